@@ -1,0 +1,1 @@
+"""Environments for lira_jax: the worm tasks (``envs.worm``) and the simulated quadruped."""
