@@ -1,0 +1,93 @@
+"""The adversary ϖ(d | s; φ) of LiRA, its prior ϖ(d), and the hindsight reparameterization gradient.
+
+Paper §"Hindsight reparameterization gradient (HRG)" and appendix "Learning conditions":
+the common architecture extracts state features, the small architecture turns them into the
+parameters of a conditional linear-rational-spline flow (transformability 0.99) whose base is the
+uniform distribution U(−d_max, d_max); the box spline maps the box onto itself, so every disturbance
+is bounded by d_max.
+
+d_max may be a traced per-agent number (conditions that differ only in d_max share one program).
+
+- ``sample``      z ~ U(−d_max, d_max), d = g(z)                            (data collection)
+- ``log_prob``    ln ϖ(d | s; φ) = Σ_j [−ln(2 d_max) − ln g'(z_j)],  z = g⁻¹(d)
+- ``hrg``         d̂ = g(sg(g⁻¹(d)); s, φ)   (eq:hrg) — numerically d, with a gradient path to φ
+- ``prior_*``     the Gaussian prior N(0, σ0) ("nominal noise"), clipped to the box when sampled
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import flax.linen as linen
+import jax
+import jax.numpy as jnp
+from jax.scipy.stats import norm
+
+from lira_jax import flows
+from lira_jax.nn import common_mlp, small_mlp
+
+sg = jax.lax.stop_gradient
+
+
+class Adversary(linen.Module):
+    """State → raw box-spline parameters [..., disturbance_dim, 4K+1].
+
+    Fields: disturbance_dim (k), num_bins (K), transformability (α, paper 0.99), feature_dim (width of
+    the common architecture's output, fed to the small architecture).
+    """
+
+    disturbance_dim: int
+    num_bins: int = 8
+    transformability: float = 0.99
+    feature_dim: int = 100
+
+    @linen.compact
+    def __call__(self, s):
+        features = common_mlp(self.feature_dim).clone(parent=self, name="features")(s)
+        p = flows.num_params("box", self.num_bins)
+        raw = small_mlp(self.disturbance_dim * p).clone(parent=self, name="flow_params")(features)
+        return raw.reshape(raw.shape[:-1] + (self.disturbance_dim, p))
+
+
+class HRGOut(NamedTuple):
+    d_hat: jax.Array  # numerically equal to d, differentiable w.r.t. φ
+    log_prob: jax.Array  # ln ϖ(d̂ | s; φ), summed over disturbance dims
+
+
+def sample(adv: Adversary, raw, key, d_max):
+    """d ~ ϖ(d | s; φ): z ~ U(−d_max, d_max)^k, d = g(z). Returns (d, ln ϖ(d | s; φ))."""
+    return flows.box_flow_sample_and_log_prob(key, raw, d_max=d_max, num_bins=adv.num_bins,
+                                              alpha=adv.transformability)
+
+
+def log_prob(adv: Adversary, raw, d, d_max):
+    """ln ϖ(d | s; φ) for given d (gradient w.r.t. φ through the density parameters only)."""
+    return flows.box_flow_log_prob(d, raw, d_max=d_max, num_bins=adv.num_bins,
+                                   alpha=adv.transformability)
+
+
+def hrg(adv: Adversary, raw, d, d_max) -> HRGOut:
+    """Hindsight reparameterization gradient, eq:hrg: d̂ = g(sg(g⁻¹(d; s, φ)); s, φ).
+
+    The base sample must be stop-gradient: without it d̂ ≡ d as a function of φ and the gradient is
+    zero. The uniform base contributes no gradient, so ln ϖ(d̂|s;φ) = Σ[−ln(2 d_max) − ln g'(z)].
+    """
+    kw = dict(kind="box", num_bins=adv.num_bins, bound=d_max, alpha=adv.transformability)
+    z, _ = flows.transform(d, raw, inverse=True, **kw)
+    d_hat, logdet = flows.transform(sg(z), raw, **kw)
+    lp = jnp.sum(-logdet - jnp.log(2.0 * d_max), axis=-1)
+    return HRGOut(d_hat, lp)
+
+
+def prior_log_prob(d, sigma0):
+    """ln ϖ(d) of the Gaussian prior N(0, σ0²) per dimension, summed over the last axis."""
+    return jnp.sum(norm.logpdf(d, 0.0, sigma0), axis=-1)
+
+
+def prior_sample(key, shape, sigma0, d_max):
+    """d ~ N(0, σ0²) clipped to [−d_max, d_max] (the Nominal condition's disturbance)."""
+    return jnp.clip(sigma0 * jax.random.normal(key, shape), -d_max, d_max)
+
+
+def kl_monte_carlo(log_q, log_prior):
+    """Per-sample Monte-Carlo term ln ϖ(d̂|s;φ) − ln ϖ(d̂) of L^φ (Alg. 1)."""
+    return log_q - log_prior

@@ -1,0 +1,417 @@
+"""The LiRA learning rule (Alg. 1, "Learning" half) as one jit-able ``train_step``.
+
+Per minibatch {(s_i, a_i, s'_i, r_i, d_i)} replayed from the buffer (no computational graph stored):
+
+1. d̂_i = HRG(ϖ(d|s_i; φ), d_i)                                   (eq:hrg)
+2. d̄_i = GRL(d̂_i)                                                (gradient reversal)
+3. Δ_i = Δ(s_i; η)                                                 (slack, Squmoid-bounded)
+4. ℓ^m_i = −ln p_w(s'_i, r_i | s_i, a_i; θ)                        (disturbance-marginalized)
+5. ℓ^a_i = −ln p_w(s'_i, r_i | s_i, a_i; d̄_i, θ)                  (disturbance-aware, RNF)
+6. ℓ_i = λ ℓ^m_i + (1 − λ) ℓ^a_i
+7. L^{θ,φ}, L^γ = MMB({ℓ_i}; γ)                                    (eq:mmb)
+8. L^φ = β/N Σ_i [ln ϖ(d̂_i|s_i; φ) − ln ϖ(d̂_i)]                 (Monte-Carlo KL of eq:model_lira)
+9. L^λ = −1/N Σ_i λ δ_i,  δ_i = ln p_w(·|d) − ln p_w(·) − ρ + Δ_i  (eq:light_robust)
+10. L^η = 1/N Σ_i ℓ^Δ_i                                            (eq:slack)
+11. minimise L^{θ,φ} + L^φ + L^λ + L^η + L^γ with AdaTerm; each loss carries gradient only into its
+    own variables (stop-gradients below), so one backward pass serves all of them.
+
+Conditions of the paper are presets (``preset``): ``nominal`` (λ = 1, β = ∞: the adversary is the
+prior, d_max = 3σ0), ``full`` (λ = 0, β = 0), ``proposal`` (λ learned, β = 1e-3), ``proposal_state``
+(state-dependent λ(s; ζ), β = 5e-3), and the ablations ``no_lira`` (no light-robust constraint: λ = 0
+with the prior regularization β = 1e-3), ``no_rnf`` (standard conditional flow), ``no_hrg``
+(likelihood-ratio gradient for the adversary) and ``no_mmb`` (mean of losses only, γ = 0).
+
+Numbers that may differ between agents (ρ, β, d_max, σ0, ε, fixed λ/γ values and which of λ, γ and
+the adversary learn) live in the ``LiRAHyper`` pytree inside the state, so e.g. nominal, full and
+proposal × seeds run as one vmapped program; only ``LiRAConfig.structure()`` fields need separate
+compiles.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from lira_jax import adversary as adv_lib
+from lira_jax import constraints
+from lira_jax.model import WorldModel, log_prob_aware, log_prob_marginal
+from lira_jax.nn import common_mlp
+from lira_jax.optim import adaterm
+
+sg = jax.lax.stop_gradient
+
+FLOWS = ("odd", "transformable")
+ADVERSARY_GRADIENTS = ("hrg", "score")
+CONDITIONS = ("nominal", "full", "proposal", "proposal_state", "no_lira", "no_rnf", "no_hrg", "no_mmb")
+
+
+# --------------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LiRAConfig:
+    """Hyperparameters of the learning rule. Paper values are the defaults (appendix "Learning conditions").
+
+    Sizes: obs_dim, action_dim, disturbance_dim, reward_dim.
+    Structure (separate compiles): flow ("odd" RNF | "transformable" for −RNF), adversary_gradient
+      ("hrg" | "score" for −HRG), state_dependent_lambda, num_bins, rnf_bound, transformability,
+      residual_model, learning_rate, adaterm_* options.
+    Numbers (vmappable across agents):
+      rho: tolerance ρ ≥ 0 of eq:light_robust (paper 1.5).
+      beta: prior regularization gain β ≥ 0 (1e-3 scalar λ, 5e-3 state-dependent λ); ``math.inf``
+        replaces the adversary by its prior (the Nominal condition).
+      d_max: box bound of the disturbance, > 0 (normalized units; 3σ0 for Nominal, 15σ0 = 1 otherwise).
+      sigma0: prior scale σ0 > 0 (0.2/3 of the tail's maximum torque).
+      epsilon: ε > 0 of the ε-insensitive slack loss (paper 0.1).
+      lam: ``None`` = λ learned (starting at ``lambda_init``), or a fixed value in [0, 1].
+      gamma: ``None`` = γ learned (starting at ``gamma_init`` ≈ 0), or a fixed value in [0, 1].
+      slack_max: upper bound of the slack Δ ∈ (0, slack_max); ``None`` = ρ (docs/deviations.md).
+    """
+
+    obs_dim: int
+    action_dim: int
+    disturbance_dim: int
+    reward_dim: int = 1
+    # structure
+    flow: str = "odd"
+    adversary_gradient: str = "hrg"
+    state_dependent_lambda: bool = False
+    num_bins: int = 8
+    rnf_bound: float = 3.0
+    transformability: float = 0.99
+    residual_model: bool = True
+    learning_rate: float = 1e-3
+    # numbers
+    rho: float = 1.5
+    beta: float = 1e-3
+    d_max: float = 1.0
+    sigma0: float = 0.2 / 3
+    epsilon: float = 0.1
+    lam: Optional[float] = None
+    lambda_init: float = 0.5
+    gamma: Optional[float] = None
+    gamma_init: float = 0.01
+    slack_max: Optional[float] = None
+
+    def __post_init__(self):
+        def need(cond, field, allowed):
+            if not cond:
+                raise ValueError(
+                    f"LiRAConfig.{field}: got {getattr(self, field)!r}; allowed: {allowed}")
+
+        for f in ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "num_bins"):
+            v = getattr(self, f)
+            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f, "an integer >= 1")
+        need(self.num_bins >= 2, "num_bins", "an integer >= 2")
+        need(self.flow in FLOWS, "flow", FLOWS)
+        need(self.adversary_gradient in ADVERSARY_GRADIENTS, "adversary_gradient", ADVERSARY_GRADIENTS)
+        need(_finite(self.rnf_bound) and self.rnf_bound > 0, "rnf_bound", "a finite number > 0")
+        need(_finite(self.transformability) and 0.0 <= self.transformability < 1.0,
+             "transformability", "a number in [0, 1)")
+        need(_finite(self.learning_rate) and self.learning_rate > 0, "learning_rate", "a finite number > 0")
+        need(_finite(self.rho) and self.rho >= 0, "rho", "a finite number >= 0")
+        need(_num(self.beta) and not math.isnan(self.beta) and self.beta >= 0, "beta",
+             "a number >= 0 (math.inf: adversary replaced by the prior)")
+        need(_finite(self.d_max) and self.d_max > 0, "d_max", "a finite number > 0")
+        need(_finite(self.sigma0) and self.sigma0 > 0, "sigma0", "a finite number > 0")
+        need(_finite(self.epsilon) and self.epsilon > 0, "epsilon", "a finite number > 0")
+        need(self.lam is None or (_finite(self.lam) and 0.0 <= self.lam <= 1.0), "lam",
+             "None (learned) or a number in [0, 1]")
+        need(_finite(self.lambda_init) and 0.0 < self.lambda_init < 1.0, "lambda_init", "a number in (0, 1)")
+        need(self.gamma is None or (_finite(self.gamma) and 0.0 <= self.gamma <= 1.0), "gamma",
+             "None (learned) or a number in [0, 1]")
+        need(_finite(self.gamma_init) and 0.0 < self.gamma_init < 1.0, "gamma_init", "a number in (0, 1)")
+        need(self.slack_max is None or (_finite(self.slack_max) and self.slack_max > 0), "slack_max",
+             "None (= rho) or a finite number > 0")
+        if self.state_dependent_lambda and self.lam is not None:
+            raise ValueError("LiRAConfig.state_dependent_lambda=True needs lam=None (a learned λ(s; ζ)); "
+                             f"got lam={self.lam!r}")
+        if self.slack_max is None and self.rho == 0 and self.lam is None:
+            raise ValueError("LiRAConfig.slack_max: with rho=0 the default slack bound (= rho) is 0; "
+                             "give slack_max > 0")
+
+    @property
+    def learns_adversary(self) -> bool:
+        return math.isfinite(self.beta)
+
+    def structure(self) -> tuple:
+        """The fields that change the compiled program; configs with equal structure can be vmapped."""
+        names = ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "flow", "adversary_gradient",
+                 "state_dependent_lambda", "num_bins", "rnf_bound", "transformability",
+                 "residual_model", "learning_rate")
+        return tuple((n, getattr(self, n)) for n in names)
+
+    def hyper(self) -> "LiRAHyper":
+        """The numeric part as a pytree (one agent)."""
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        slack_max = self.rho if self.slack_max is None else self.slack_max
+        return LiRAHyper(
+            rho=f(self.rho),
+            beta=f(self.beta if self.learns_adversary else 0.0),
+            d_max=f(self.d_max),
+            sigma0=f(self.sigma0),
+            epsilon=f(self.epsilon),
+            slack_max=f(max(slack_max, 1e-6)),
+            learn_adversary=f(1.0 if self.learns_adversary else 0.0),
+            learn_lambda=f(1.0 if self.lam is None else 0.0),
+            lambda_fixed=f(self.lambda_init if self.lam is None else self.lam),
+            lambda_init=f(self.lambda_init),
+            learn_gamma=f(1.0 if self.gamma is None else 0.0),
+            gamma_fixed=f(self.gamma_init if self.gamma is None else self.gamma),
+            gamma_init=f(self.gamma_init),
+        )
+
+
+def _num(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _finite(x) -> bool:
+    return _num(x) and math.isfinite(x)
+
+
+@flax.struct.dataclass
+class LiRAHyper:
+    """Per-agent numbers of the learning rule (pytree leaves; stack them to vmap conditions)."""
+
+    rho: jax.Array
+    beta: jax.Array
+    d_max: jax.Array
+    sigma0: jax.Array
+    epsilon: jax.Array
+    slack_max: jax.Array
+    learn_adversary: jax.Array
+    learn_lambda: jax.Array
+    lambda_fixed: jax.Array
+    lambda_init: jax.Array
+    learn_gamma: jax.Array
+    gamma_fixed: jax.Array
+    gamma_init: jax.Array
+
+
+def preset(condition: str, obs_dim: int, action_dim: int, disturbance_dim: int, reward_dim: int = 1,
+           **overrides) -> LiRAConfig:
+    """The paper's conditions (section "Numerical verification", "Ablation tests") as configs.
+
+    ``overrides`` replace any field (e.g. ``rho=1.0``), validated like the config itself.
+    """
+    if condition not in CONDITIONS:
+        raise ValueError(f"condition: got {condition!r}; allowed: {CONDITIONS}")
+    sigma0 = overrides.get("sigma0", 0.2 / 3)
+    base = dict(obs_dim=obs_dim, action_dim=action_dim, disturbance_dim=disturbance_dim,
+                reward_dim=reward_dim, sigma0=sigma0, d_max=15.0 * sigma0)
+    table = {
+        "nominal": dict(lam=1.0, beta=math.inf, d_max=3.0 * sigma0),
+        "full": dict(lam=0.0, beta=0.0),
+        "proposal": dict(lam=None, beta=1e-3),
+        "proposal_state": dict(lam=None, beta=5e-3, state_dependent_lambda=True),
+        "no_lira": dict(lam=0.0, beta=1e-3),
+        "no_rnf": dict(lam=None, beta=1e-3, flow="transformable"),
+        "no_hrg": dict(lam=None, beta=1e-3, adversary_gradient="score"),
+        "no_mmb": dict(lam=None, beta=1e-3, gamma=0.0),
+    }
+    kwargs = {**base, **table[condition], **overrides}
+    fields = {f.name for f in dataclasses.fields(LiRAConfig)}
+    unknown = sorted(set(kwargs) - fields)
+    if unknown:
+        raise ValueError(f"preset overrides: unknown fields {unknown}; allowed: {sorted(fields)}")
+    return LiRAConfig(**kwargs)
+
+
+def stack_hypers(hypers):
+    """Stack per-agent ``LiRAHyper`` pytrees along a new leading agent axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *hypers)
+
+
+# --------------------------------------------------------------------------------------------------
+# State and data
+# --------------------------------------------------------------------------------------------------
+class Batch(NamedTuple):
+    """A minibatch of stored transitions (no computational graph). ``mask`` marks valid rows."""
+
+    s: jax.Array  # [N, obs_dim]
+    a: jax.Array  # [N, action_dim]
+    s_next: jax.Array  # [N, obs_dim]
+    r: jax.Array  # [N, reward_dim]
+    d: jax.Array  # [N, disturbance_dim]
+    mask: jax.Array  # [N] bool
+
+
+@flax.struct.dataclass
+class LiRAState:
+    params: Any  # {"model", "adversary", "slack", "lambda", "gamma"}
+    opt_state: Any
+    hyper: LiRAHyper
+    step: jax.Array
+
+
+class Learner(NamedTuple):
+    """The learning rule as pure functions (optax-style factory output)."""
+
+    config: LiRAConfig
+    model: WorldModel
+    adversary: adv_lib.Adversary
+    init: Callable  # (key, hyper=None) -> LiRAState
+    train_step: Callable  # (state, batch) -> (state, metrics)
+    loss: Callable  # (params, hyper, batch) -> (total, metrics)
+    disturb: Callable  # (params, hyper, s, key) -> d
+    lambda_value: Callable  # (params, hyper, s) -> λ (scalar or per state)
+    gamma_value: Callable  # (params, hyper) -> γ
+
+
+def _masked_mean(x, mask):
+    m = mask.astype(x.dtype)
+    return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
+def learner(config: LiRAConfig) -> Learner:
+    """Build the learning rule for one structure; vmap ``init``/``train_step`` over agents."""
+    if not isinstance(config, LiRAConfig):
+        raise TypeError(f"learner: expected a LiRAConfig, got {type(config).__name__}")
+    model = WorldModel(obs_dim=config.obs_dim, reward_dim=config.reward_dim, num_bins=config.num_bins,
+                       flow=config.flow, bound=config.rnf_bound,
+                       transformability=config.transformability, residual=config.residual_model)
+    adversary = adv_lib.Adversary(disturbance_dim=config.disturbance_dim, num_bins=config.num_bins,
+                                  transformability=config.transformability)
+    slack_net = common_mlp(1)
+    lambda_net = common_mlp(1, zero_init_output=True) if config.state_dependent_lambda else None
+    optimizer = adaterm(learning_rate=config.learning_rate)
+
+    def init(key, hyper: Optional[LiRAHyper] = None) -> LiRAState:
+        hyper = config.hyper() if hyper is None else hyper
+        k_model, k_adv, k_slack, k_lam = jax.random.split(key, 4)
+        s = jnp.zeros((1, config.obs_dim))
+        a = jnp.zeros((1, config.action_dim))
+        d = jnp.zeros((1, config.disturbance_dim))
+        params = {
+            "model": model.init(k_model, s, a, d),
+            "adversary": adversary.init(k_adv, s),
+            "slack": slack_net.init(k_slack, s),
+        }
+        lam_raw = constraints.bounded_inverse(hyper.lambda_init)
+        if lambda_net is None:
+            params["lambda"] = lam_raw
+        else:
+            p = lambda_net.init(k_lam, s)
+            # zero-initialised output: λ(s; ζ) = λ_init for every state at the start
+            p = jax.tree_util.tree_map_with_path(
+                lambda path, x: x + lam_raw if _is_output_bias(path) else x, p)
+            params["lambda"] = p
+        params["gamma"] = constraints.bounded_inverse(hyper.gamma_init)
+        return LiRAState(params=params, opt_state=optimizer.init(params), hyper=hyper,
+                         step=jnp.zeros((), jnp.int32))
+
+    def lambda_value(params, hyper, s):
+        if lambda_net is None:
+            learned = constraints.bounded(params["lambda"])
+        else:
+            learned = constraints.bounded(lambda_net.apply(params["lambda"], s)[..., 0])
+        return jnp.where(hyper.learn_lambda > 0, learned, hyper.lambda_fixed)
+
+    def gamma_value(params, hyper):
+        return jnp.where(hyper.learn_gamma > 0, constraints.bounded(params["gamma"]), hyper.gamma_fixed)
+
+    def disturb(params, hyper, s, key):
+        """d ~ ϖ(d | s; φ) for data collection (the prior N(0, σ0) clipped to d_max when β = ∞)."""
+        k_flow, k_prior = jax.random.split(key)
+        raw = adversary.apply(params["adversary"], s)
+        d_flow, _ = adv_lib.sample(adversary, raw, k_flow, hyper.d_max)
+        d_prior = adv_lib.prior_sample(k_prior, d_flow.shape, hyper.sigma0, hyper.d_max)
+        return jnp.where(hyper.learn_adversary > 0, d_flow, d_prior)
+
+    def loss(params, hyper: LiRAHyper, batch: Batch):
+        mask = batch.mask
+        learn_adv = hyper.learn_adversary > 0
+        y = jnp.concatenate([batch.s_next, batch.r], axis=-1)
+        loc, scale = model.apply(params["model"], batch.s, batch.a, method=WorldModel.marginal)
+
+        # Adversary: HRG (eq:hrg) or the likelihood-ratio alternative (−HRG ablation)
+        raw_adv = adversary.apply(params["adversary"], batch.s)
+        if config.adversary_gradient == "hrg":
+            d_hat, log_q = adv_lib.hrg(adversary, raw_adv, batch.d, hyper.d_max)
+            d_hat = jnp.where(learn_adv, d_hat, batch.d)  # prior adversary: no graph to φ
+        else:
+            d_hat = batch.d
+            log_q = adv_lib.log_prob(adversary, raw_adv, batch.d, hyper.d_max)
+        d_bar = constraints.grl(d_hat, jnp.float32(1.0))
+
+        raw_rnf = model.apply(params["model"], d_bar, method=WorldModel.rnf_params)
+        lp_m = log_prob_marginal(y, loc, scale)
+        lp_a = log_prob_aware(model, y, loc, scale, raw_rnf)
+        l_m, l_a = -lp_m, -lp_a
+
+        lam = lambda_value(params, hyper, batch.s)  # scalar or [N]
+        lam_n = jnp.broadcast_to(lam, l_m.shape)
+        per_sample = sg(lam_n) * l_m + (1.0 - sg(lam_n)) * l_a
+        gamma = gamma_value(params, hyper)
+        mmb = constraints.mmb(per_sample, gamma, mask)
+
+        # L^φ: Monte-Carlo KL to the prior (reparameterized through d̂ with HRG)
+        log_prior = adv_lib.prior_log_prob(d_hat, hyper.sigma0)
+        kl = adv_lib.kl_monte_carlo(log_q, log_prior)
+        kl_mean = _masked_mean(kl, mask)
+        if config.adversary_gradient == "hrg":
+            loss_phi = hyper.beta * kl_mean
+            loss_score = 0.0
+        else:
+            # Score-function gradients of both adversary objectives (batch-mean baselines):
+            # the adversary ascends L^{θ,φ} through ℓ^a (weight ∂L^{θ,φ}/∂ℓ^a_i = w_i (1 − λ_i)) and
+            # descends the KL term.
+            w = sg(constraints.mmb_weights(per_sample, gamma, mask)) * (1.0 - sg(lam_n))
+            adv_signal = w * (sg(l_a) - sg(_masked_mean(l_a, mask)))
+            kl_signal = sg(kl) - sg(kl_mean)
+            m = mask.astype(log_q.dtype)
+            loss_score = -jnp.sum(adv_signal * log_q * m) + hyper.beta * _masked_mean(kl_signal * log_q, mask)
+            loss_phi = 0.0
+        loss_adv = hyper.learn_adversary * (loss_phi + loss_score)
+
+        # λ and the slack (eq:light_robust, eq:slack, Alg. 1)
+        gap = sg(constraints.light_robust_gap(lp_a, lp_m))
+        delta = constraints.slack(slack_net.apply(params["slack"], batch.s)[..., 0], hyper.slack_max)
+        residual = constraints.light_robust_residual(gap, hyper.rho, delta)
+        loss_lambda = hyper.learn_lambda * constraints.lambda_loss(lam_n, residual, mask)
+        loss_eta = hyper.learn_lambda * constraints.slack_loss(gap, hyper.rho, delta, lam_n,
+                                                               hyper.epsilon, mask)
+        loss_gamma = hyper.learn_gamma * mmb.gamma_loss
+
+        total = mmb.loss + loss_adv + loss_lambda + loss_eta + loss_gamma
+        metrics = {
+            "loss": total,
+            "l_m": _masked_mean(l_m, mask),
+            "l_a": _masked_mean(l_a, mask),
+            "gap": _masked_mean(gap, mask),
+            "lambda": _masked_mean(lam_n, mask),
+            "gamma": gamma,
+            "slack": _masked_mean(delta, mask),
+            "residual": _masked_mean(residual, mask),
+            "kl": kl_mean,
+            "mmb_mean": mmb.mean,
+            "mmb_mid": mmb.midrange,
+        }
+        return total, metrics
+
+    def train_step(state: LiRAState, batch: Batch):
+        grads, metrics = jax.grad(loss, has_aux=True)(state.params, state.hyper, batch)
+        # A minibatch with no valid row (padding at the end of an epoch) must not move anything.
+        any_valid = jnp.any(batch.mask)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        params, opt_state = jax.tree.map(lambda new, old: jnp.where(any_valid, new, old),
+                                         (params, opt_state), (state.params, state.opt_state))
+        new_state = state.replace(params=params, opt_state=opt_state,
+                                  step=state.step + any_valid.astype(jnp.int32))
+        return new_state, metrics
+
+    return Learner(config=config, model=model, adversary=adversary, init=init, train_step=train_step,
+                   loss=loss, disturb=disturb, lambda_value=lambda_value, gamma_value=gamma_value)
+
+
+def _is_output_bias(path) -> bool:
+    keys = [getattr(p, "key", None) for p in path]
+    return "output" in keys and keys[-1] == "bias"

@@ -1,0 +1,222 @@
+"""Tests of lira_jax.lira: config validation, presets, gradient routing, vmapped conditions, masks,
+and the behavioural test of λ on synthetic data with a known disturbance strength."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lira_jax import adversary as A
+from lira_jax import constraints, lira, synthetic
+from lira_jax.model import WorldModel, log_prob_aware, log_prob_marginal
+
+OBS, ACT, DIST = 3, 2, 2
+
+
+def _batch(key, n=32, valid=None, d_scale=0.5):
+    k = jax.random.split(key, 5)
+    mask = jnp.ones(n, bool) if valid is None else jnp.arange(n) < valid
+    return lira.Batch(
+        s=jax.random.normal(k[0], (n, OBS)),
+        a=jax.random.uniform(k[1], (n, ACT), minval=-1, maxval=1),
+        s_next=jax.random.normal(k[2], (n, OBS)),
+        r=jax.random.normal(k[3], (n, 1)),
+        d=d_scale * jax.random.uniform(k[4], (n, DIST), minval=-1, maxval=1),
+        mask=mask)
+
+
+def _norm(tree):
+    return float(jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree))))
+
+
+# ------------------------------------------------------------------------------------------------
+def test_config_validation_and_presets():
+    for bad in (dict(rho=-1.0), dict(beta=-1e-3), dict(beta=float("nan")), dict(d_max=0.0),
+                dict(epsilon=0.0), dict(lam=1.5), dict(gamma=-0.1), dict(num_bins=1),
+                dict(flow="spline"), dict(adversary_gradient="reinforce"), dict(obs_dim=0),
+                dict(transformability=1.0), dict(lam=0.3, state_dependent_lambda=True)):
+        with pytest.raises(ValueError, match="LiRAConfig"):
+            lira.LiRAConfig(**{**dict(obs_dim=OBS, action_dim=ACT, disturbance_dim=DIST), **bad})
+    with pytest.raises(ValueError, match="condition"):
+        lira.preset("adversarial", OBS, ACT, DIST)
+    with pytest.raises(ValueError, match="unknown fields"):
+        lira.preset("proposal", OBS, ACT, DIST, rhoo=1.0)
+
+    sigma0 = 0.2 / 3
+    nom = lira.preset("nominal", OBS, ACT, DIST)
+    assert nom.lam == 1.0 and math.isinf(nom.beta) and nom.d_max == pytest.approx(3 * sigma0)
+    assert not nom.learns_adversary
+    full = lira.preset("full", OBS, ACT, DIST)
+    assert full.lam == 0.0 and full.beta == 0.0 and full.d_max == pytest.approx(15 * sigma0)
+    prop = lira.preset("proposal", OBS, ACT, DIST)
+    assert prop.lam is None and prop.beta == 1e-3 and prop.rho == 1.5 and prop.epsilon == 0.1
+    assert lira.preset("proposal_state", OBS, ACT, DIST).beta == 5e-3
+    assert lira.preset("no_mmb", OBS, ACT, DIST).gamma == 0.0
+    # conditions that differ only in numbers share one program
+    same = {lira.preset(c, OBS, ACT, DIST).structure()
+            for c in ("nominal", "full", "proposal", "no_lira", "no_mmb")}
+    assert len(same) == 1
+    assert lira.preset("no_rnf", OBS, ACT, DIST).structure() != prop.structure()
+    assert lira.preset("no_hrg", OBS, ACT, DIST).structure() != prop.structure()
+
+
+@pytest.fixture(scope="module")
+def shared():
+    """One learner for all numeric conditions (one compile), with init and grad functions."""
+    L = lira.learner(lira.preset("proposal", OBS, ACT, DIST))
+    grad = jax.jit(jax.grad(lambda p, h, b: L.loss(p, h, b)[0]))
+    return L, grad
+
+
+def _hyper(cond):
+    return lira.preset(cond, OBS, ACT, DIST).hyper()
+
+
+def test_gradient_routing_by_condition(shared):
+    L, grad = shared
+    b = _batch(jax.random.key(0))
+    st = L.init(jax.random.key(1), _hyper("proposal"))
+
+    def norms(cond):
+        g = grad(st.params, _hyper(cond), b)
+        cond_params = g["model"]["params"]["conditioner"]
+        return dict(model_base=_norm(g["model"]["params"]["base"]), rnf=_norm(cond_params),
+                    adversary=_norm(g["adversary"]), slack=_norm(g["slack"]),
+                    lam=_norm(g["lambda"]), gamma=_norm(g["gamma"]))
+
+    p = norms("proposal")
+    assert all(v > 0 for v in p.values()), p
+    n = norms("nominal")  # λ = 1, adversary = prior: no RNF, adversary, λ or slack gradient
+    assert n["model_base"] > 0 and n["gamma"] > 0
+    assert n["rnf"] == 0 and n["adversary"] == 0 and n["lam"] == 0 and n["slack"] == 0
+    f = norms("full")  # λ = 0 fixed: the adversary learns, λ and the slack do not
+    assert f["adversary"] > 0 and f["rnf"] > 0 and f["lam"] == 0 and f["slack"] == 0
+    m = norms("no_mmb")
+    assert m["gamma"] == 0 and m["lam"] > 0
+
+
+def test_adversary_gradient_is_reversed_model_gradient(shared):
+    """With β = 0 and λ = 0 (Full), φ's gradient is minus the gradient of L^{θ,φ} through d̂ (GRL)."""
+    L, grad = shared
+    b = _batch(jax.random.key(2))
+    h = _hyper("full")
+    st = L.init(jax.random.key(3), h)
+    g_adv = grad(st.params, h, b)["adversary"]
+
+    def model_loss_through_dhat(adv_params):
+        raw = L.adversary.apply(adv_params, b.s)
+        d_hat = A.hrg(L.adversary, raw, b.d, h.d_max).d_hat
+        y = jnp.concatenate([b.s_next, b.r], -1)
+        loc, scale, raw_rnf = L.model.apply(st.params["model"], b.s, b.a, d_hat)
+        l_a = -log_prob_aware(L.model, y, loc, scale, raw_rnf)
+        gamma = L.gamma_value(st.params, h)
+        return constraints.mmb(l_a, gamma, b.mask).loss
+
+    g_ref = jax.grad(model_loss_through_dhat)(st.params["adversary"])
+    for x, y in zip(jax.tree.leaves(g_adv), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(x, -y, rtol=2e-4, atol=1e-6)
+    assert _norm(g_ref) > 0
+
+
+def test_lambda_and_gamma_losses_move_the_right_way(shared):
+    L, grad = shared
+    st = L.init(jax.random.key(4), _hyper("proposal"))
+    b = _batch(jax.random.key(5))
+    h = _hyper("proposal")
+    _, m = L.loss(st.params, h, b)
+    g = grad(st.params, h, b)
+    # L^λ = −λ mean(δ): dλ_raw ∝ −mean(δ) (λ' > 0)
+    assert np.sign(float(g["lambda"])) == -np.sign(float(m["residual"]))
+    # L^γ = γ (mean − mid): dγ_raw ∝ mean − mid
+    assert np.sign(float(g["gamma"])) == np.sign(float(m["mmb_mean"] - m["mmb_mid"]))
+
+
+def test_vmapped_conditions_equal_individual_runs(shared):
+    L, _ = shared
+    conds = ("nominal", "full", "proposal", "no_lira", "no_mmb")
+    hyper = lira.stack_hypers([_hyper(c) for c in conds])
+    keys = jax.random.split(jax.random.key(6), len(conds))
+    batches = [_batch(k) for k in jax.random.split(jax.random.key(7), 2)]
+
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *batches)
+
+    def run(key, h):
+        return jax.lax.scan(L.train_step, L.init(key, h), stacked)
+
+    st_v, m_v = jax.jit(jax.vmap(run))(keys, hyper)
+    run_j = jax.jit(run)
+    for i, c in enumerate(conds):
+        st_i, m_i = run_j(keys[i], _hyper(c))
+        for k in ("l_m", "l_a", "gap", "lambda", "gamma", "kl"):
+            np.testing.assert_allclose(m_v[k][i], m_i[k], rtol=2e-4, atol=2e-5, err_msg=f"{c}/{k}")
+    assert float(m_v["lambda"][0, -1]) == 1.0 and float(m_v["lambda"][1, -1]) == 0.0
+    assert bool(jnp.all(jnp.isfinite(m_v["loss"])))
+
+
+def test_mask_semantics(shared):
+    L, _ = shared
+    h = _hyper("proposal")
+    st = L.init(jax.random.key(8), h)
+    full = _batch(jax.random.key(9), n=20)
+    padded = lira.Batch(*[jnp.concatenate([x, jnp.ones((12,) + x.shape[1:], x.dtype) * 7])
+                          for x in full[:-1]], mask=jnp.arange(32) < 20)
+    step = jax.jit(L.train_step)
+    s1, m1 = step(st, full)
+    s2, m2 = step(st, padded)
+    for k in m1:
+        np.testing.assert_allclose(m1[k], m2[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    for x, y in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    empty = padded._replace(mask=jnp.zeros(32, bool))
+    s3, _ = step(st, empty)
+    for x, y in zip(jax.tree.leaves((s3.params, s3.opt_state)), jax.tree.leaves((st.params, st.opt_state))):
+        np.testing.assert_array_equal(x, y)
+    assert int(s3.step) == 0 and int(s1.step) == 1
+
+
+@pytest.mark.parametrize("cond", ["no_hrg", "no_rnf", "proposal_state"])
+def test_structural_variants_train(cond):
+    L = lira.learner(lira.preset(cond, OBS, ACT, DIST))
+    st0 = L.init(jax.random.key(10))
+    if cond == "proposal_state":
+        lam = L.lambda_value(st0.params, st0.hyper, jax.random.normal(jax.random.key(12), (5, OBS)))
+        assert lam.shape == (5,)
+        np.testing.assert_allclose(lam, 0.5, atol=1e-6)  # λ(s; ζ) starts at 1/2 everywhere
+    step = jax.jit(L.train_step)
+    st = st0
+    for i in range(3):
+        st, m = step(st, _batch(jax.random.key(20 + i)))
+    assert all(np.isfinite(float(v)) for v in m.values())
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), st.params, st0.params)
+    assert max(jax.tree.leaves(moved["adversary"])) > 0 and max(jax.tree.leaves(moved["lambda"])) > 0
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(st.params))
+
+
+def test_disturb_respects_condition(shared):
+    L, _ = shared
+    s = jax.random.normal(jax.random.key(13), (4000, OBS))
+    for cond in ("nominal", "proposal"):
+        h = _hyper(cond)
+        st = L.init(jax.random.key(14), h)
+        d = L.disturb(st.params, h, s, jax.random.key(15))
+        assert float(jnp.max(jnp.abs(d))) <= float(h.d_max) + 1e-6
+        if cond == "nominal":
+            assert float(jnp.std(d)) == pytest.approx(0.2 / 3, rel=0.05)  # the prior N(0, σ0)
+        else:
+            assert float(jnp.std(d)) > 0.2  # the initial flow adversary covers the whole box
+
+
+@pytest.mark.slow
+def test_lambda_tracks_disturbance_strength():
+    """Proposal on synthetic data: λ falls toward 0 when d cannot affect s', rises toward 1 when the
+    disturbance's effect makes the gap exceed ρ, and the gap then settles near ρ (issue 2)."""
+    L = synthetic.make_learner(obs_dim=4)
+    steps = 5000
+    m = synthetic.run(L, [0.0, 5.0], steps, seed=0)
+    lam, gap = np.asarray(m["lambda"]), np.asarray(m["gap"])
+    half = steps // 2
+    assert lam[0, -500:].mean() < 0.15, lam[0, -500:].mean()  # weak: λ → 0
+    assert lam[1, half:].mean() > 0.55, lam[1, half:].mean()  # strong: λ rises
+    assert abs(gap[1, half:].mean() - 1.5) < 0.75, gap[1, half:].mean()  # gap near ρ = 1.5
+    assert gap[0, -500:].mean() < 1.5  # weak: the constraint is never active
