@@ -111,7 +111,8 @@ def bench_fused(config, obs_dim, agents, calls, warmup, seed=0):
         out = jax.block_until_ready(fn(state, params, obs, k))
         times.append(time.perf_counter() - t0)
         state = out[1]
-    assert fn._cache_size() == 1, "the control step recompiled"
+    if hasattr(fn, "_cache_size"):
+        assert fn._cache_size() == 1, "the control step recompiled"
     res = summarize(times)
     res.update(agents=agents, obs_dim=obs_dim, num_candidates=config.num_candidates,
                rollouts_per_step=config.iterations * config.num_kept * agents,

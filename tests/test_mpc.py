@@ -2,7 +2,7 @@
 
 Unit checks use the spec's numbers (§3.3, §3.4); control tests use the known dynamics of spec §6 and
 compare AccelMPPI side by side with the plain MPPI baseline (``mpc.mppi_config``) at the same budget of
-model rollouts. Seeds are vmapped inside one jitted program per variant; margins are several standard
+model rollouts. All seeds of a variant run inside one jitted program (``_over_seeds``); margins are several standard
 errors wide (measured over 64 seeds while writing the tests) and still far below the effect sizes.
 """
 import dataclasses
@@ -281,6 +281,18 @@ def _mlp_returns(params, a):
 
 
 _SMALL = C(horizon=5, num_candidates=64)
+_TRACES = {"n": 0}
+
+
+def _counting_mlp_returns(params, a):
+    _TRACES["n"] += 1                   # a Python side effect: runs only when jax (re)traces
+    return _mlp_returns(params, a)
+
+
+def _n_compiles(jitted, traces):
+    """Compiles of a jitted function: its cache size where jax exposes it, else the trace count."""
+    size = getattr(jitted, "_cache_size", None)
+    return size() if size is not None else traces
 
 
 def _params(seed):
@@ -292,7 +304,7 @@ def _params(seed):
 def _small_compiled():
     """One planner, its jitted solve with a traced budget, and its real-time (jitted step-wise) form."""
     pl = mpc.accel_mppi(_SMALL, 2)
-    solve = jax.jit(lambda s, p, k, n: pl.solve(s, jax.tree_util.Partial(_mlp_returns, p), k, n))
+    solve = jax.jit(lambda s, p, k, n: pl.solve(s, jax.tree_util.Partial(_counting_mlp_returns, p), k, n))
     return pl, solve, mpc.realtime_planner(pl, _mlp_returns)
 
 
@@ -300,6 +312,7 @@ def test_step_wise_api_equals_solve_with_budget():
     pl, solve, rt = _small_compiled()
     params, key = _params(0), jax.random.PRNGKey(7)
     state = pl.init()
+    traces0 = _TRACES["n"]
     # Run a few control steps so that the warm-started priors differ from N(0, 1).
     for _ in range(2):
         state = solve(state, params, key, 4)[1]
@@ -312,7 +325,7 @@ def test_step_wise_api_equals_solve_with_budget():
         assert int(got[2].iterations) == k
         if k < 4:
             carry = rt.iterate(carry, params)
-    assert solve._cache_size() == 1                   # the budget is traced: one program for all k
+    assert _TRACES["n"] - traces0 <= 1 and _n_compiles(solve, 1) == 1   # the budget is traced: one program
     assert int(solve(state, params, key, 99)[2].iterations) == 4       # clipped to config.iterations
     assert int(solve(state, params, key, -1)[2].iterations) == 0
     # Different budgets give different plans (the budget is not ignored).
@@ -320,7 +333,7 @@ def test_step_wise_api_equals_solve_with_budget():
 
 
 def test_vmap_over_agents_and_no_recompile_between_steps():
-    pl = mpc.accel_mppi(_SMALL, 2)
+    pl = _small_compiled()[0]
     agents = 6
     states = jax.vmap(lambda _: pl.init())(jnp.arange(agents))
     keys = jax.random.split(jax.random.PRNGKey(0), agents)
@@ -328,16 +341,17 @@ def test_vmap_over_agents_and_no_recompile_between_steps():
 
     # (1) The literal jit(vmap(solve)), with the model parameters inside a tree_util.Partial.
     solve_all = jax.jit(jax.vmap(pl.solve))
-    out = solve_all(states, jax.tree_util.Partial(_mlp_returns, params), keys)
+    traces0 = _TRACES["n"]
+    out = solve_all(states, jax.tree_util.Partial(_counting_mlp_returns, params), keys)
     for step in range(3):
         new_params = jax.tree_util.tree_map(lambda x: x + 0.1 * (step + 1), params)   # a learning update
-        out2 = solve_all(out[1], jax.tree_util.Partial(_mlp_returns, new_params), keys)
-    assert solve_all._cache_size() == 1
+        out2 = solve_all(out[1], jax.tree_util.Partial(_counting_mlp_returns, new_params), keys)
+    assert _TRACES["n"] - traces0 == 1 and _n_compiles(solve_all, 1) == 1
     # Each agent's plan equals its own unbatched solve.
-    single = jax.jit(lambda s, p, k: pl.solve(s, jax.tree_util.Partial(_mlp_returns, p), k))
+    single = _small_compiled()[1]
     for i in (0, agents - 1):
         ref = single(jax.tree_util.tree_map(lambda x: x[i], states),
-                     jax.tree_util.tree_map(lambda x: x[i], params), keys[i])
+                     jax.tree_util.tree_map(lambda x: x[i], params), keys[i], 4)
         np.testing.assert_allclose(out[0][i], ref[0], rtol=1e-5, atol=1e-6)
     assert out2[0].shape == (agents, 5, 2) and out2[2].scale.shape == (agents, 5, 2)
 
@@ -396,10 +410,16 @@ def _bimodal(a):
     return -jnp.minimum(jnp.sum((a - 0.5) ** 2, axis=(1, 2)), jnp.sum((a + 0.5) ** 2, axis=(1, 2)))
 
 
+def _over_seeds(fn, *xs):
+    """All seeds in one jitted program. lax.map rather than vmap: with these tiny per-seed problems the
+    runtime is the same on CPU, and the program compiles about twice as fast (measured: 2.5 s vs 5 s)."""
+    return jax.jit(lambda *xs: jax.lax.map(lambda x: fn(*x), xs))(*xs)
+
+
 @functools.lru_cache(maxsize=None)
 def _warm_started_runs(variant, solves=10):
     """``solves`` warm-started solves of the static problems of spec §6.2–6.3, in one jitted program per
-    variant (problem chosen by a traced flag, so both share one compile), vmapped over seeds.
+    variant (problem chosen by a traced flag, so both share one compile).
 
     Returns ``{"quadratic": plans [24, solves, H], "bimodal": plans [16, solves, H]}``."""
     pl = mpc.accel_mppi(VARIANTS[variant], 1)
@@ -415,7 +435,7 @@ def _warm_started_runs(variant, solves=10):
     n_quad, n_bi = 24, 16
     keys = jax.random.split(jax.random.PRNGKey(11), n_quad + n_bi)
     flags = jnp.arange(n_quad + n_bi) < n_quad
-    plans = np.asarray(jax.jit(jax.vmap(one))(keys, flags))      # [seeds, solves, H]
+    plans = np.asarray(_over_seeds(one, keys, flags))              # [seeds, solves, H]
     return {"quadratic": plans[:n_quad], "bimodal": plans[n_quad:]}
 
 
@@ -493,7 +513,7 @@ def _closed_loop(variant, seeds=8, steps=60, time_shift=True):
                                           jax.random.split(key, steps))
         return jnp.sum(cost), jnp.linalg.norm(x_final)
 
-    return tuple(np.asarray(o) for o in jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(5), seeds)))
+    return tuple(np.asarray(o) for o in _over_seeds(one, jax.random.split(jax.random.PRNGKey(5), seeds)))
 
 
 def test_double_integrator_closed_loop_beats_plain_mppi():
