@@ -6,6 +6,11 @@ Test disturbances, in the adversary's normalized units (1 = the tail's maximum t
 * :func:`brownian_disturbance`: the softmax mixture of Brownian processes (the equation before
   "where K = 2"), rescaled so that its sample standard deviation over the episode is ``scale · σ0`` in
   every dimension (k = 3 and k = 6 in the paper).
+
+The protocol (:func:`test_disturbances`, :func:`evaluate_models`, :func:`summarize`): every model is tested
+without exploration noise on the three disturbances for ``trials`` episodes each; per model the IQM of the
+returns, per condition the robust statistic over models (:mod:`lira_jax.statistics`: drop best/worst and
+1.5-IQR outliers, mean ± 95 % CI) and the eq:metric score.
 """
 
 from __future__ import annotations
@@ -63,3 +68,75 @@ def brownian_disturbance(key: jax.Array, steps: int, dim: int, scale: float, sig
     weights = jax.nn.softmax(eps[mixtures:], axis=0)  # over k = 1..K, from the processes K+1..2K
     d_tilde = jnp.sum(weights * eps[:mixtures], axis=0)
     return scale * sigma0 * d_tilde / jnp.std(d_tilde, axis=0, ddof=ddof, keepdims=True)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The test protocol: 3 test disturbances × trials per model, IQM per model, robust statistic per condition
+# ----------------------------------------------------------------------------------------------------
+from lira_jax.statistics import iqm, performance_metric, robust_mean_ci, robust_stat  # noqa: E402
+
+#: The paper's three test disturbances, weakest first.
+TEST_DISTURBANCES = ("nominal", "brownian3", "brownian6")
+
+
+def test_disturbances(key: jax.Array, trials: int, steps: int, dim: int, sigma0: float = SIGMA0,
+                      names=TEST_DISTURBANCES) -> dict:
+    """Pre-generated test disturbance sequences ``{name: [trials, steps, dim]}`` (clipped to [-1, 1]).
+
+    "nominal" is the prior N(0, σ0) (clipped at 3σ0, the 20 % the paper allows for nominal noise);
+    "brownianK" is the Brownian mixture scaled to K σ0. Trial i of a name is the same for every model.
+    """
+    if not (isinstance(trials, int) and trials >= 1):
+        raise ValueError(f"test_disturbances: trials={trials!r}; allowed: an int >= 1")
+    out = {}
+    for j, name in enumerate(names):
+        keys = jax.random.split(jax.random.fold_in(key, j), trials)
+        if name == "nominal":
+            seq = jax.vmap(lambda k: nominal_disturbance(k, steps, dim, sigma0, d_max=3 * sigma0))(keys)
+        elif name.startswith("brownian"):
+            scale = float(name[len("brownian"):])
+            seq = jax.vmap(lambda k: brownian_disturbance(k, steps, dim, scale, sigma0))(keys)
+        else:
+            raise ValueError(f"test_disturbances: unknown disturbance {name!r}; allowed: 'nominal', "
+                             "'brownian<k>' (e.g. brownian3)")
+        out[name] = jnp.clip(seq, -1.0, 1.0)
+    return out
+
+
+def evaluate_models(evaluate_fn, params, hyper, disturbances: dict, key, progress=None) -> dict:
+    """Returns ``{name: [A, trials]}`` of episode returns for every model (A agents) and test disturbance.
+
+    ``evaluate_fn`` is ``lira_jax.train.make_evaluator(...)``; all trials of all disturbances and models
+    run as one batch of A × (names × trials) episodes.
+    """
+    import numpy as np
+
+    names = list(disturbances)
+    a = jax.tree.leaves(hyper)[0].shape[0]
+    seq = np.concatenate([np.asarray(disturbances[n]) for n in names], axis=0)  # [names*trials, T, k]
+    batch = np.broadcast_to(seq[None], (a,) + seq.shape)
+    returns = evaluate_fn(params, hyper, batch, key, progress)  # [A, names*trials]
+    trials = seq.shape[0] // len(names)
+    return {n: returns[:, i * trials:(i + 1) * trials] for i, n in enumerate(names)}
+
+
+def summarize(returns: dict, conditions) -> dict:
+    """Per-model IQM, per-condition robust statistics and the eq:metric score.
+
+    ``returns[name]`` is [A, trials]; ``conditions[i]`` names agent i's condition. Returns a JSON-able
+    dict with ``iqm[cond][name]`` (list over that condition's models), ``stats[cond][name]`` (mean,
+    half_width), ``metric[cond]`` (per-model values) and ``metric_stats[cond]`` (mean, half_width).
+    """
+    import numpy as np
+
+    conds = list(dict.fromkeys(conditions))
+    idx = {c: [i for i, ci in enumerate(conditions) if ci == c] for c in conds}
+    per_model = {c: {n: [float(v) for v in iqm(np.asarray(r)[idx[c]], axis=-1)] for n, r in returns.items()}
+                 for c in conds}
+    stats = {c: {n: list(robust_mean_ci(v)) for n, v in per_model[c].items()} for c in conds}
+    out = {"iqm": per_model, "stats": stats}
+    if all("nominal" in per_model[c] for c in conds):
+        metric = performance_metric(per_model)
+        out["metric"] = {c: [float(x) for x in metric[c]] for c in conds}
+        out["metric_stats"] = {c: list(robust_mean_ci(metric[c])) for c in conds}
+    return out

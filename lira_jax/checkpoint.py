@@ -1,0 +1,120 @@
+"""Checkpoint and resume of a whole training run with orbax.
+
+What is saved (after every ``checkpoint_every`` episodes): every agent's parameters, optimizer state, the
+auto-tuned λ/γ/Δ parameters, the hyper-parameter pytree, the planner's warm-start state, every replay
+buffer (only its filled rows), raw PRNG key data (``jax.random.key_data``, never typed keys), the episode
+counter, the per-episode metric history and a fingerprint of the configuration.
+
+Orbax writes each checkpoint to a temporary directory and renames it when complete, so a run killed
+mid-save keeps its previous checkpoint. A checkpoint written by a different configuration is refused
+with the list of differing fields.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import serialization
+
+from lira_jax import buffer as buffer_lib
+
+
+class ConfigMismatchError(ValueError):
+    """Raised when resuming from a checkpoint written by a different configuration."""
+
+
+def fingerprint(config: dict) -> str:
+    """A stable hash of a JSON-able configuration dict."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _diff(a: dict, b: dict, prefix="") -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k, "<missing>"), b.get(k, "<missing>")
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: checkpoint {va!r} vs now {vb!r}")
+    return out
+
+
+def _trim_buffers(buffers: buffer_lib.Buffer):
+    """Host copy of the buffers with only the filled rows (rows [0, size) while not yet wrapped)."""
+    sizes = np.asarray(jax.device_get(buffers.size))
+    n = int(sizes.max()) if sizes.size else 0
+    data = jax.tree.map(lambda x: np.asarray(jax.device_get(x[:, :max(n, 1)])), buffers.data)
+    return {"data": serialization.to_state_dict(data), "size": sizes, "pos": np.asarray(buffers.pos)}
+
+
+def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
+    data_like = like.data
+    rows = serialization.from_state_dict(jax.tree.map(lambda x: np.asarray(x[:, :1]), data_like),
+                                         saved["data"])
+
+    def pad(x_like, x):
+        full = np.zeros(x_like.shape, x_like.dtype)
+        full[:, : x.shape[1]] = x
+        return jnp.asarray(full)
+
+    data = jax.tree.map(pad, data_like, rows)
+    return buffer_lib.Buffer(data=data, size=jnp.asarray(saved["size"], jnp.int32),
+                             pos=jnp.asarray(saved["pos"], jnp.int32))
+
+
+class RunCheckpointer:
+    """Save / restore the state of one training group in ``directory`` (orbax CheckpointManager)."""
+
+    def __init__(self, directory: str, config: dict, keep: int = 2):
+        self.directory = directory
+        self.config = config
+        self.fingerprint = fingerprint(config)
+        self._mgr = ocp.CheckpointManager(
+            directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+                                                 enable_async_checkpointing=False),
+            item_names=("state", "buffers", "meta"))
+
+    def latest_episode(self) -> Optional[int]:
+        return self._mgr.latest_step()
+
+    def check_config(self, episode: int) -> dict:
+        """The saved metadata of ``episode``; ConfigMismatchError if its config differs from ours."""
+        meta = self._mgr.restore(episode, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        if meta.get("fingerprint") != self.fingerprint:
+            diffs = _diff(meta.get("config", {}), json.loads(json.dumps(self.config, default=str)))
+            raise ConfigMismatchError(
+                f"checkpoint in {self.directory} (episode {episode}) was written by a different "
+                f"configuration; refusing to resume. Differences: " + ("; ".join(diffs) or "unknown")
+                + ". Use a new --out directory, or rerun with the original settings.")
+        return meta
+
+    def save(self, episode: int, state, buffers: buffer_lib.Buffer, key, history: list, extra=None):
+        """Save after ``episode`` episodes; ``state`` is any pytree of arrays (typed keys not allowed)."""
+        tree = serialization.to_state_dict(jax.device_get(state))
+        meta = {"fingerprint": self.fingerprint, "config": json.loads(json.dumps(self.config, default=str)),
+                "episode": int(episode), "key_data": np.asarray(jax.random.key_data(key)).tolist(),
+                "history": history, "extra": extra or {}}
+        self._mgr.save(int(episode), args=ocp.args.Composite(
+            state=ocp.args.StandardSave(tree), buffers=ocp.args.StandardSave(_trim_buffers(buffers)),
+            meta=ocp.args.JsonSave(meta)), force=True)
+        self._mgr.wait_until_finished()
+
+    def restore(self, episode: int, state_like, buffers_like: buffer_lib.Buffer):
+        """(state, buffers, key, meta) of ``episode``, shaped like the given fresh state and buffers."""
+        meta = self.check_config(episode)
+        restored = self._mgr.restore(episode, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(), buffers=ocp.args.StandardRestore()))
+        state = serialization.from_state_dict(jax.device_get(state_like), restored["state"])
+        state = jax.tree.map(lambda like, x: jnp.asarray(x, like.dtype), state_like, state)
+        buffers = _untrim_buffers(restored["buffers"], buffers_like)
+        key = jax.random.wrap_key_data(jnp.asarray(meta["key_data"], jnp.uint32))
+        return state, buffers, key, meta
+
+    def close(self):
+        self._mgr.close()

@@ -1,0 +1,256 @@
+"""``python -m lira_jax.report RUN_DIR``: tables and figures from a task directory of a sweep.
+
+RUN_DIR is ``OUT/<task>`` (holding one sub-directory per group with ``metrics.jsonl`` and ``eval.json``).
+Writes ``RUN_DIR/summary.md`` and PNG figures in the style of the paper's learning-curve figures (mean
+and 95 % band over seeds per condition: score, light-robust gap, λ, disturbance scale) and its
+test-performance figure (per-model IQM returns on the three test disturbances).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections import defaultdict
+
+import numpy as np
+from scipy import stats as sstats
+
+from lira_jax import statistics
+
+CURVES = (("score", "score (return)"), ("gap", "ln p(·|d) − ln p(·)"), ("lambda", "λ"),
+          ("dscale", "disturbance scale (std of d)"))
+ORDER = ("nominal", "full", "proposal", "proposal_state", "no_lira", "no_rnf", "no_hrg", "no_mmb")
+
+
+def _read_jsonl(path):
+    from lira_jax.train import read_jsonl
+
+    return read_jsonl(path)
+
+
+def load(run_dir: str):
+    """(metrics rows, eval records) of every group below ``run_dir``."""
+    rows, evals = [], []
+    for name in sorted(os.listdir(run_dir)):
+        g = os.path.join(run_dir, name)
+        if not os.path.isdir(g):
+            continue
+        rows += _read_jsonl(os.path.join(g, "metrics.jsonl"))
+        ep = os.path.join(g, "eval.json")
+        if os.path.exists(ep):
+            with open(ep) as f:
+                evals.append(json.load(f))
+    return rows, evals
+
+
+def _sorted_conditions(conds):
+    return sorted(set(conds), key=lambda c: (ORDER.index(c) if c in ORDER else len(ORDER), c))
+
+
+def curves(rows):
+    """{condition: {metric: (episodes, mean, half_width_95)}} over seeds."""
+    by = defaultdict(lambda: defaultdict(dict))  # cond -> episode -> seed -> row
+    for r in rows:
+        by[r["condition"]][r["episode"]][r["seed"]] = r
+    out = {}
+    for c, eps in by.items():
+        episodes = sorted(eps)
+        out[c] = {}
+        for key, _ in CURVES + (("l_m", ""), ("l_a", ""), ("gamma", ""), ("kl", "")):
+            mean, half = [], []
+            for e in episodes:
+                v = np.array([row[key] for row in eps[e].values() if key in row], float)
+                mean.append(v.mean() if v.size else np.nan)
+                if v.size > 1:
+                    half.append(sstats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
+                else:
+                    half.append(0.0)
+            out[c][key] = (np.array(episodes), np.array(mean), np.array(half))
+    return out
+
+
+def eval_summary(evals):
+    """Combine the groups' eval records into one summary (IQM per model, robust stats, eq:metric)."""
+    from lira_jax.evaluate import summarize
+
+    returns, conds = defaultdict(list), []
+    for ev in evals:
+        for name, r in ev["returns"].items():
+            returns[name].append(np.asarray(r))
+        conds += [lab["condition"] for lab in ev["labels"]]
+    if not conds:
+        return None
+    returns = {k: np.concatenate(v, axis=0) for k, v in returns.items()}
+    return summarize(returns, conds)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(cur, run_dir):
+    plt = _plt()
+    paths = []
+    for key, label in CURVES:
+        fig, ax = plt.subplots(figsize=(6.0, 3.6))
+        for c in _sorted_conditions(cur):
+            x, m, h = cur[c][key]
+            ax.plot(x, m, label=c)
+            ax.fill_between(x, m - h, m + h, alpha=0.25)
+        if key == "gap":
+            ax.axhline(1.5, color="k", lw=0.8, ls="--", label="ρ = 1.5")
+        ax.set_xlabel("episode")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = os.path.join(run_dir, f"learn_{key}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_test(summary, run_dir):
+    plt = _plt()
+    conds = _sorted_conditions(summary["iqm"])
+    names = list(next(iter(summary["iqm"].values())))
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    width = 0.8 / max(len(conds), 1)
+    for i, c in enumerate(conds):
+        for j, n in enumerate(names):
+            vals = np.asarray(summary["iqm"][c][n])
+            xpos = j + (i - (len(conds) - 1) / 2) * width
+            ax.boxplot(vals, positions=[xpos], widths=width * 0.8, patch_artist=True,
+                       boxprops=dict(facecolor=f"C{i}", alpha=0.5), medianprops=dict(color="k"),
+                       manage_ticks=False)
+            ax.scatter(np.full(vals.shape, xpos), vals, s=8, color=f"C{i}", zorder=3,
+                       label=c if j == 0 else None)
+    ax.set_xticks(range(len(names)), names)
+    ax.set_ylabel("IQM return per model")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = os.path.join(run_dir, "test_performance.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _fmt(mean, half):
+    if mean is None or not np.isfinite(mean):
+        return "n/a"
+    digits = 0 if abs(mean) >= 100 else 2
+    return f"{mean:.{digits}f} ± {half:.{digits}f}" if np.isfinite(half) else f"{mean:.{digits}f}"
+
+
+def lambda_table(rows, frac: float = 0.1):
+    """Final λ per condition: robust statistic over seeds of each seed's mean λ in the last ``frac``
+    of the episodes (the paper's Table "balance")."""
+    by = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        by[r["condition"]][r["seed"]].append((r["episode"], r["lambda"]))
+    out = {}
+    for c, seeds in by.items():
+        finals = []
+        for v in seeds.values():
+            v = sorted(v)
+            k = max(1, int(round(frac * len(v))))
+            finals.append(np.mean([x for _, x in v[-k:]]))
+        mean, half = statistics.robust_mean_ci(finals)
+        out[c] = {"mean": mean, "half_width": half, "std": float(np.std(finals, ddof=1)) if len(finals) > 1
+                  else 0.0, "per_seed": [float(x) for x in finals]}
+    return out
+
+
+def write_summary(run_dir: str) -> str:
+    rows, evals = load(run_dir)
+    if not rows:
+        raise FileNotFoundError(f"{run_dir}: no metrics.jsonl below this directory")
+    task = rows[0].get("task", os.path.basename(os.path.normpath(run_dir)))
+    cur = curves(rows)
+    figs = plot_curves(cur, run_dir)
+    summ = eval_summary(evals)
+    lines = [f"# {task}: LiRA sweep summary", ""]
+    conds = _sorted_conditions(cur)
+    n_seeds = {c: len({r['seed'] for r in rows if r['condition'] == c}) for c in conds}
+    n_ep = {c: max(r["episode"] for r in rows if r["condition"] == c) for c in conds}
+    lines += ["| condition | seeds | episodes | final score (mean ± 95 % CI over seeds) | final λ | final gap |",
+              "|---|---|---|---|---|---|"]
+    for c in conds:
+        _, m, h = cur[c]["score"]
+        lines.append(f"| {c} | {n_seeds[c]} | {n_ep[c]} | {m[-1]:.1f} ± {h[-1]:.1f} | "
+                     f"{cur[c]['lambda'][1][-1]:.3f} | {cur[c]['gap'][1][-1]:.2f} |")
+    lines.append("")
+    if summ is not None:
+        names = list(next(iter(summ["iqm"].values())))
+        lines += ["## Test performance (Table \"performance\")", "",
+                  "Per model: IQM of the test returns; per condition: drop best and worst, drop 1.5-IQR "
+                  "outliers, mean ± 95 % CI. The metric is eq:metric.", ""]
+        head = "| condition | " + " | ".join(names) + (" | eq:metric |" if "metric_stats" in summ else " |")
+        lines += [head, "|" + "---|" * (len(names) + 1 + ("metric_stats" in summ))]
+        for c in _sorted_conditions(summ["iqm"]):
+            cells = [_fmt(*summ["stats"][c][n]) for n in names]
+            if "metric_stats" in summ:
+                cells.append(_fmt(*summ["metric_stats"][c]))
+            lines.append(f"| {c} | " + " | ".join(cells) + " |")
+        lines.append("")
+        lines.append(f"![test performance]({os.path.basename(plot_test(summ, run_dir))})")
+        lines.append("")
+    lam = lambda_table(rows)
+    lines += ["## λ (Table \"balance\")", "",
+              "Mean λ over the last 10 % of episodes per seed; robust mean ± 95 % CI (and std) over seeds.", "",
+              "| condition | λ | std over seeds |", "|---|---|---|"]
+    for c in conds:
+        lines.append(f"| {c} | {lam[c]['mean']:.3f} ± {lam[c]['half_width']:.3f} | {lam[c]['std']:.3f} |")
+    lines.append("")
+    lines += ["## Learning curves (mean and 95 % band over seeds)", ""]
+    lines += [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
+    lines.append("")
+    timing = [ev.get("timing") for ev in evals if ev.get("timing")]
+    if timing:
+        lines += ["## Compute", "", "| group agents | device | train wall (s) | eval wall (s) |", "|---|---|---|---|"]
+        for t in timing:
+            lines.append(f"| {t['agents']} | {t['device']} ({t['platform']}) | {t['train_wall_s']:.0f} | "
+                         f"{t.get('eval_wall_s', float('nan')):.0f} |")
+        lines.append("")
+    coll = [r["wall_collect_s"] for r in rows if "wall_collect_s" in r]
+    learn = [r["wall_learn_s"] for r in rows if "wall_learn_s" in r]
+    if coll:
+        lines.append(f"Per episode: collection {np.median(coll):.2f} s, learning {np.median(learn):.2f} s "
+                     f"(medians); last episode learning {learn[-1]:.2f} s.")
+        lines.append("")
+    path = os.path.join(run_dir, "summary.md")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write("\n".join(lines))
+    os.replace(tmp, path)
+    if summ is not None:
+        from lira_jax.train import write_json_atomic
+
+        write_json_atomic(os.path.join(run_dir, "summary.json"), {"eval": summ, "lambda": lam})
+    return path
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m lira_jax.report", description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", help="a task directory of a sweep (OUT/<task>)")
+    args = p.parse_args(argv)
+    if not os.path.isdir(args.run_dir):
+        print(f"{p.prog}: error: {args.run_dir!r} is not a directory", file=sys.stderr)
+        raise SystemExit(2)
+    try:
+        print(write_summary(args.run_dir))
+    except FileNotFoundError as e:
+        print(f"{p.prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+if __name__ == "__main__":
+    main()

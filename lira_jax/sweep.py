@@ -1,0 +1,263 @@
+"""``python -m lira_jax.sweep``: train, evaluate and report LiRA on the worm tasks, all seeds at once.
+
+Conditions that differ only in numbers (nominal, full, proposal, no_lira, no_mmb) and all their seeds
+form one *group* trained as a single vmapped, jit-compiled program; the structural ablations (no_rnf,
+no_hrg, proposal_state) form groups of their own. Layout of ``--out``::
+
+    OUT/sweep.json                     the resolved settings of the last invocation
+    OUT/<task>/<group>/metrics.jsonl   one line per agent and episode (written as it goes)
+    OUT/<task>/<group>/checkpoints/    orbax checkpoints (resume with --resume)
+    OUT/<task>/<group>/eval.json       test returns of every model (3 disturbances x trials)
+    OUT/<task>/summary.md, *.png       tables and figures (python -m lira_jax.report OUT/<task>)
+
+Presets: ``smoke`` (seconds; CI), ``quick`` (the default; minutes on a 2-core CPU), ``paper`` (the full
+protocol: 200 episodes of 500 steps, 1024 candidates, 30 test trials, 12 seeds).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+TASKS = ("tail2", "tail3", "tail4")
+BACKENDS = ("auto", "mujoco", "mjx")
+
+
+@dataclass(frozen=True)
+class Preset:
+    episodes: int
+    episode_length: int
+    buffer_capacity: int
+    num_candidates: int
+    iterations: int
+    eval_trials: int
+    seeds: int
+    replay_chunk: int = 32
+    horizon: int = 12
+    checkpoint_every: int = 1
+
+
+PRESETS = {
+    # CI: exercises every stage (train, checkpoint, resume, evaluate, report) in seconds
+    "smoke": Preset(episodes=2, episode_length=16, buffer_capacity=64, num_candidates=32, iterations=2,
+                    eval_trials=2, seeds=1, replay_chunk=4),
+    # the default: a few minutes on a 2-core CPU, long enough for the scores to rise
+    "quick": Preset(episodes=12, episode_length=200, buffer_capacity=2400, num_candidates=128, iterations=4,
+                    eval_trials=4, seeds=2, replay_chunk=32),
+    # the paper's protocol (app:worm, app:learn, app:mpc, section "Numerical verification")
+    "paper": Preset(episodes=200, episode_length=500, buffer_capacity=102_400, num_candidates=1024,
+                    iterations=4, eval_trials=30, seeds=12, replay_chunk=64, checkpoint_every=5),
+}
+
+
+class UsageError(ValueError):
+    pass
+
+
+def parse_args(argv=None):
+    from lira_jax.lira import CONDITIONS
+
+    p = argparse.ArgumentParser(
+        prog="python -m lira_jax.sweep",
+        description="Train, evaluate and report LiRA on the worm tasks (all seeds of a condition in one program).")
+    p.add_argument("--task", default="tail3", help=f"one of {', '.join(TASKS)} or 'all' (default tail3)")
+    p.add_argument("--conditions", default="nominal,full,proposal",
+                   help=f"comma-separated, from: {', '.join(CONDITIONS)} (default nominal,full,proposal)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per condition (default: the preset's)")
+    p.add_argument("--preset", default="quick", help=f"one of {', '.join(PRESETS)} (default quick)")
+    p.add_argument("--episodes", type=int, default=None, help="training episodes (default: the preset's)")
+    p.add_argument("--out", default="runs/sweep", help="output directory (default runs/sweep)")
+    p.add_argument("--resume", action="store_true", help="continue the runs found in --out")
+    p.add_argument("--backend", default="auto",
+                   help="training collection: 'mujoco' (native MuJoCo from the host), 'mjx' (one jitted "
+                        "episode with MJX), or 'auto' (mujoco; see results/bench_env.md)")
+    p.add_argument("--eval-backend", default="auto",
+                   help="evaluation: 'mujoco', 'mjx', or 'auto' (mjx on GPU, mujoco on CPU)")
+    p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
+    p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
+    p.add_argument("--no-eval", action="store_true", help="train only")
+    p.add_argument("--no-report", action="store_true", help="do not write summary.md / figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+    try:
+        validate(args)
+    except UsageError as e:
+        p.print_usage(sys.stderr)
+        print(f"{p.prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+    return args
+
+
+def validate(args) -> None:
+    """Check every argument before anything is imported or compiled (UsageError → exit code 2)."""
+    from lira_jax.lira import CONDITIONS
+
+    if args.task != "all" and args.task not in TASKS:
+        raise UsageError(f"--task {args.task!r}: allowed {', '.join(TASKS)} or all")
+    conds = [c.strip() for c in args.conditions.split(",") if c.strip()]
+    if not conds:
+        raise UsageError("--conditions: give at least one condition")
+    bad = [c for c in conds if c not in CONDITIONS]
+    if bad:
+        raise UsageError(f"--conditions: unknown {', '.join(bad)}; allowed: {', '.join(CONDITIONS)}")
+    if len(set(conds)) != len(conds):
+        raise UsageError(f"--conditions: duplicates in {args.conditions!r}")
+    args.conditions = conds
+    if args.preset not in PRESETS:
+        raise UsageError(f"--preset {args.preset!r}: allowed {', '.join(PRESETS)}")
+    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
+    if args.seed < 0:
+        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.backend not in BACKENDS:
+        raise UsageError(f"--backend {args.backend!r}: allowed {', '.join(BACKENDS)}")
+    if args.eval_backend not in BACKENDS:
+        raise UsageError(f"--eval-backend {args.eval_backend!r}: allowed {', '.join(BACKENDS)}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UsageError(f"--out {args.out!r} exists and is not a directory")
+    parent = os.path.dirname(os.path.abspath(args.out))
+    probe = args.out if os.path.isdir(args.out) else parent
+    while probe and not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.access(probe or ".", os.W_OK):
+        raise UsageError(f"--out {args.out!r}: {probe!r} is not writable")
+
+
+def resolve(args) -> dict:
+    """The full settings of this invocation (JSON-able)."""
+    pre = PRESETS[args.preset]
+    pre = dataclasses.replace(
+        pre,
+        episodes=args.episodes or pre.episodes,
+        seeds=args.seeds or pre.seeds,
+        eval_trials=args.eval_trials or pre.eval_trials,
+        checkpoint_every=args.checkpoint_every or pre.checkpoint_every)
+    tasks = list(TASKS) if args.task == "all" else [args.task]
+    return {"preset": args.preset, "settings": dataclasses.asdict(pre), "tasks": tasks,
+            "conditions": args.conditions, "seed": args.seed, "backend": args.backend,
+            "eval_backend": args.eval_backend, "out": args.out}
+
+
+def groups_of(conditions, obs_dim, action_dim, disturbance_dim):
+    """Conditions grouped by program structure: ``{group_name: [(condition, LiRAConfig), ...]}``."""
+    from lira_jax import lira
+
+    groups: dict = {}
+    names: dict = {}
+    for c in conditions:
+        cfg = lira.preset(c, obs_dim, action_dim, disturbance_dim)
+        key = cfg.structure()
+        if key not in names:
+            names[key] = c if c in ("no_rnf", "no_hrg", "proposal_state") else "main"
+        groups.setdefault(names[key], []).append((c, cfg))
+    return groups
+
+
+def _backends(settings, args_backend, args_eval_backend):
+    import jax
+
+    on_gpu = jax.default_backend() != "cpu"
+    train_b = "mujoco" if args_backend == "auto" else args_backend
+    eval_b = ("mjx" if on_gpu else "mujoco") if args_eval_backend == "auto" else args_eval_backend
+    return train_b, eval_b
+
+
+def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True):
+    import jax
+    import numpy as np
+
+    import envs.worm as worm
+    from lira_jax import agent as agent_lib
+    from lira_jax import evaluate, lira, mpc, train
+
+    s = Preset(**resolved["settings"])
+    out = resolved["out"]
+    os.makedirs(out, exist_ok=True)
+    train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
+    train_b, eval_b = _backends(s, resolved["backend"], resolved["eval_backend"])
+    collect = "host" if train_b == "mujoco" else "jit"
+    mpc_cfg = mpc.AccelMPPIConfig(horizon=s.horizon, num_candidates=s.num_candidates, iterations=s.iterations)
+    tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
+                             buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
+                             collect=collect, checkpoint_every=s.checkpoint_every)
+    device = jax.devices()[0]
+    summary = {}
+    for task in resolved["tasks"]:
+        env = worm.make(task, train_b)
+        env_eval = env if eval_b == train_b else worm.make(task, eval_b)
+        groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size)
+        task_dir = os.path.join(out, task)
+        for gname, members in groups.items():
+            gdir = os.path.join(task_dir, gname)
+            labels, hypers, init_keys = [], [], []
+            for c, cfg in members:
+                for seed in range(s.seeds):
+                    labels.append({"task": task, "condition": c, "seed": seed})
+                    hypers.append(cfg.hyper())
+                    init_keys.append(jax.random.fold_in(jax.random.key(resolved["seed"]), seed))
+            agent = agent_lib.make(members[0][1], mpc_cfg)
+            trainer = train.make_trainer(agent, env, tcfg)
+            fp = {"task": task, "group": gname, "labels": labels,
+                  "lira": {c: dataclasses.asdict(cfg) for c, cfg in members},
+                  "mpc": dataclasses.asdict(mpc_cfg), "train": dataclasses.asdict(tcfg),
+                  "env": dataclasses.asdict(env.config), "seed": resolved["seed"]}
+            run_key = jax.random.fold_in(jax.random.key(resolved["seed"] + 1), TASKS.index(task))
+            t0 = time.perf_counter()
+            state, history = train.run_group(
+                trainer, labels=labels, hypers=lira.stack_hypers(hypers), init_keys=jax.numpy.stack(init_keys),
+                run_key=run_key, run_dir=gdir, config=fp, resume=resume, progress=progress,
+                desc=f"{task}/{gname} ({len(labels)} agents)")
+            wall_train = time.perf_counter() - t0
+            timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
+                      "agents": len(labels), "collect": collect}
+            eval_path = os.path.join(gdir, "eval.json")
+            if do_eval and not (resume and os.path.exists(eval_path)):
+                t1 = time.perf_counter()
+                ev_collect = "host" if eval_b == "mujoco" else "jit"
+                evaluator = train.make_evaluator(agent, env_eval, s.episode_length, ev_collect)
+                dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
+                                                   s.episode_length, env.disturbance_size)
+                returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
+                                                   state.agents.lira.hyper, dists,
+                                                   jax.random.key(resolved["seed"] + 3))
+                timing["eval_wall_s"] = time.perf_counter() - t1
+                train.write_json_atomic(eval_path, {
+                    "labels": labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},
+                    "trials": s.eval_trials, "episode_length": s.episode_length, "timing": timing})
+            summary[f"{task}/{gname}"] = timing
+        if do_report:
+            from lira_jax import report
+            report.write_summary(task_dir)
+    return summary
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    resolved = resolve(args)
+    from lira_jax.train import RunExistsError
+    from lira_jax.checkpoint import ConfigMismatchError
+
+    try:
+        summary = run(resolved, resume=args.resume, progress=not args.no_progress,
+                      do_eval=not args.no_eval, do_report=not args.no_report)
+    except (RunExistsError, ConfigMismatchError) as e:
+        print(f"python -m lira_jax.sweep: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+    print(json.dumps(summary, indent=1))
+    for task in resolved["tasks"]:
+        path = os.path.join(resolved["out"], task, "summary.md")
+        if os.path.exists(path):
+            print(f"summary: {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,463 @@
+"""The episode loop of Alg. 1 for many agents at once: collect with MPC + adversary, then replay all.
+
+A *group* is a set of agents (seeds × conditions) that share one compiled program (equal
+``LiRAConfig.structure()``); every function here acts on the whole group, vmapped over the agent axis.
+
+Per episode (paper section "Numerical verification", appendices "Learning conditions", "MPC conditions"):
+
+1. **Collect** ``episode_length`` control steps: AccelMPPI on the disturbance-marginalized model's mean
+   rollout gives the action (+ exploration noise with the plan's scale), the adversary samples d, the
+   env steps with head torques = action and tail torques = d; (s, a, s', r, d) are stored with no graph.
+   Two drivers behind one interface (``collect_host`` / ``collect_jit``):
+   - ``host``: native MuJoCo stepped from Python, a jitted vmapped policy per control step;
+   - ``jit``: one jitted ``lax.scan`` over the whole episode with MJX physics and the planner inside.
+2. **Learn**: one epoch over the whole buffer, uniformly shuffled without replacement, minibatches of at
+   most 32, one ``train_step`` each, inside ``lax.scan`` (chunks of ``replay_chunk`` minibatches per call,
+   so every epoch length reuses one compiled program).
+
+Episode loop, metrics files, checkpoints and resume: :func:`run_group`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lira_jax import agent as agent_lib
+from lira_jax import buffer as buffer_lib
+from lira_jax import lira
+
+COLLECTORS = ("host", "jit")
+
+
+class Transition(NamedTuple):
+    """One stored experience (Alg. 1: B = B ∪ (s, a, s', r, d))."""
+
+    s: Any
+    a: Any
+    s_next: Any
+    r: Any
+    d: Any
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The loop's numbers. Paper values are the defaults (appendix "Learning conditions", app:worm)."""
+
+    episodes: int = 200
+    episode_length: int = 500
+    buffer_capacity: int = buffer_lib.PAPER_CAPACITY
+    batch_size: int = buffer_lib.PAPER_BATCH_SIZE
+    replay_chunk: int = 32
+    collect: str = "host"
+    explore: bool = True
+    checkpoint_every: int = 1
+
+    def __post_init__(self):
+        for f in ("episodes", "episode_length", "buffer_capacity", "batch_size", "replay_chunk",
+                  "checkpoint_every"):
+            v = getattr(self, f)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"TrainConfig.{f}: got {v!r}; allowed: an integer >= 1")
+        if self.collect not in COLLECTORS:
+            raise ValueError(f"TrainConfig.collect: got {self.collect!r}; allowed: {COLLECTORS}")
+        if self.episode_length > self.buffer_capacity:
+            raise ValueError(f"TrainConfig.episode_length={self.episode_length} exceeds "
+                             f"buffer_capacity={self.buffer_capacity}")
+
+
+@flax.struct.dataclass
+class GroupState:
+    agents: agent_lib.AgentState  # leaves [A, ...]
+    buffers: buffer_lib.Buffer  # leaves [A, capacity, ...]
+
+
+# --------------------------------------------------------------------------------------------------
+# Policy functions shared by both drivers
+# --------------------------------------------------------------------------------------------------
+def _train_policy(agent: agent_lib.Agent, explore: bool):
+    """(params, hyper, planner, obs [A, O], key, t) -> (planner, action [A, a], d [A, k]), one key per agent."""
+
+    def policy(params, hyper, planner, obs, key, t):
+        keys = jax.random.split(jax.random.fold_in(key, t), obs.shape[0])
+        out = jax.vmap(agent.act, in_axes=(0, 0, 0, 0, 0, None))(params, hyper, planner, obs, keys, explore)
+        return out.planner, out.action, out.disturbance
+
+    return policy
+
+
+def _eval_policy(agent: agent_lib.Agent):
+    """Policy for E episodes per agent without exploration: obs [A, E, O]; disturbance is ignored."""
+
+    def per_agent(params, hyper, planner, obs, keys):
+        out = jax.vmap(agent.act, in_axes=(None, None, 0, 0, 0, None))(params, hyper, planner, obs, keys, False)
+        return out.planner, out.action
+
+    def policy(params, hyper, planner, obs, key, t):
+        a, e = obs.shape[:2]
+        keys = jax.random.split(jax.random.fold_in(key, t), a * e).reshape(a, e)
+        return jax.vmap(per_agent)(params, hyper, planner, obs, keys)
+
+    return policy
+
+
+def _planner_init(agent: agent_lib.Agent, batch_shape):
+    p = agent.planner.init()
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, tuple(batch_shape) + x.shape), p)
+
+
+# --------------------------------------------------------------------------------------------------
+# Drivers
+# --------------------------------------------------------------------------------------------------
+class Rollout(NamedTuple):
+    obs: Any  # [T+1, B, O] (host: numpy)
+    action: Any  # [T, B, a]
+    disturbance: Any  # [T, B, k]
+    reward: Any  # [T, B]
+
+
+def rollout_host(env, step_fn: Callable, carry, key, batch_shape, steps: int,
+                 disturbances: Optional[np.ndarray] = None, progress: Optional[Callable] = None) -> tuple:
+    """Native-MuJoCo driver: ``step_fn(carry, obs, key, t) -> (carry, action, d)`` is jitted; the env runs
+    on the host. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances)."""
+    b = int(np.prod(batch_shape))
+    env_state = env.reset_batch(key, b)
+    obs = np.zeros((steps + 1, b, env.obs_size), np.float32)
+    act = np.zeros((steps, b, env.action_size), np.float32)
+    dist = np.zeros((steps, b, env.disturbance_size), np.float32)
+    rew = np.zeros((steps, b), np.float32)
+    obs[0] = env_state.obs
+    policy_key = jax.random.fold_in(key, 1)
+    for t in range(steps):
+        o = jnp.asarray(obs[t].reshape(tuple(batch_shape) + (env.obs_size,)))
+        carry, a, d = step_fn(carry, o, policy_key, t)
+        a = np.asarray(a).reshape(b, -1)
+        d = np.asarray(d).reshape(b, -1) if disturbances is None else disturbances[:, t]
+        env_state = env.step_batch(env_state, a, d)
+        act[t], dist[t], rew[t] = a, d, env_state.reward
+        obs[t + 1] = env_state.obs
+        if progress is not None:
+            progress(t)
+    return carry, Rollout(obs, act, np.clip(dist, -1.0, 1.0), rew)
+
+
+def rollout_jit(env, step_fn: Callable, carry, key, batch_shape, steps: int, disturbances=None):
+    """MJX driver: the whole episode in one ``lax.scan`` (call it inside ``jax.jit``)."""
+    b = int(np.prod(batch_shape))
+    env_state = env.reset_batch(key, b)
+    policy_key = jax.random.fold_in(key, 1)
+    step_env = jax.vmap(env.step)
+
+    def body(c, t):
+        carry, es = c
+        o = es.obs.reshape(tuple(batch_shape) + (env.obs_size,))
+        carry, a, d = step_fn(carry, o, policy_key, t)
+        a = a.reshape(b, -1)
+        d = d.reshape(b, -1) if disturbances is None else disturbances[:, t]
+        es2 = step_env(es, a, d)
+        return (carry, es2), (es.obs, a, jnp.clip(d, -1.0, 1.0), es2.reward, es2.obs)
+
+    (carry, _), (o, a, d, r, o_next) = jax.lax.scan(body, (carry, env_state), jnp.arange(steps))
+    obs = jnp.concatenate([o, o_next[-1:]], axis=0)
+    return carry, Rollout(obs, a, d, r)
+
+
+# --------------------------------------------------------------------------------------------------
+# The group trainer
+# --------------------------------------------------------------------------------------------------
+class Trainer(NamedTuple):
+    agent: agent_lib.Agent
+    env: Any
+    config: TrainConfig
+    init: Callable  # (keys [A], hypers [A]) -> GroupState
+    collect: Callable  # (state, key, progress=None) -> (state with the episode stored, Rollout)
+    learn: Callable  # (state, key) -> (state, metrics {name: [A]})
+
+
+def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
+    """Build the collect / learn functions of one group for ``env`` (backend "mujoco" for
+    ``collect="host"``, "mjx" for ``collect="jit"``)."""
+    want = "mujoco" if config.collect == "host" else "mjx"
+    if env.backend != want:
+        raise ValueError(f"make_trainer: collect={config.collect!r} needs an env with backend={want!r}, "
+                         f"got {env.backend!r}")
+    cfg_l = agent.learner.config
+    if (env.obs_size, env.action_size, env.disturbance_size) != (cfg_l.obs_dim, cfg_l.action_dim,
+                                                                cfg_l.disturbance_dim):
+        raise ValueError(f"make_trainer: env sizes (obs, action, disturbance) = "
+                         f"{(env.obs_size, env.action_size, env.disturbance_size)} differ from the agent's "
+                         f"{(cfg_l.obs_dim, cfg_l.action_dim, cfg_l.disturbance_dim)}")
+    learner = agent.learner
+    policy = _train_policy(agent, config.explore)
+    example = Transition(s=jnp.zeros(env.obs_size), a=jnp.zeros(env.action_size),
+                         s_next=jnp.zeros(env.obs_size), r=jnp.zeros(cfg_l.reward_dim),
+                         d=jnp.zeros(env.disturbance_size))
+    capacity = config.buffer_capacity
+
+    def init(keys, hypers) -> GroupState:
+        agents = jax.jit(jax.vmap(agent.init))(keys, hypers)
+        buffers = jax.vmap(lambda _: buffer_lib.init(capacity, example))(jnp.arange(keys.shape[0]))
+        return GroupState(agents=agents, buffers=buffers)
+
+    def step_fn(carry, obs, key, t):
+        params, hyper, planner = carry
+        planner, a, d = policy(params, hyper, planner, obs, key, t)
+        return (params, hyper, planner), a, d
+
+    if config.collect == "host":
+        step_host = jax.jit(step_fn)
+
+        def rollout(params, hyper, key, progress):
+            a = jax.tree.leaves(hyper)[0].shape[0]
+            carry, ro = rollout_host(env, step_host, (params, hyper, _planner_init(agent, (a,))), key, (a,),
+                                     config.episode_length, progress=progress)
+            return carry[2], ro
+    else:
+        @jax.jit
+        def _rollout_jit(params, hyper, key):
+            a = jax.tree.leaves(hyper)[0].shape[0]
+            carry, ro = rollout_jit(env, step_fn, (params, hyper, _planner_init(agent, (a,))), key, (a,),
+                                    config.episode_length)
+            return carry[2], ro
+
+        def rollout(params, hyper, key, progress):
+            return _rollout_jit(params, hyper, key)
+
+    @jax.jit
+    def store(buffers, obs, action, disturbance, reward):
+        # [T(+1), A, ...] -> per-agent rows [A, T, ...]
+        rows = Transition(s=obs[:-1], a=action, s_next=obs[1:], r=reward[..., None], d=disturbance)
+        rows = jax.tree.map(lambda x: jnp.swapaxes(jnp.asarray(x, jnp.float32), 0, 1), rows)
+        return jax.vmap(buffer_lib.add)(buffers, rows)
+
+    def _replay_one(lira_state, buf, perm, start):
+        def step(carry, rows, mask):
+            st, sums, count = carry
+            batch = lira.Batch(rows.s, rows.a, rows.s_next, rows.r, rows.d, mask)
+            st, m = learner.train_step(st, batch)
+            valid = jnp.any(mask)
+            sums = {k: sums[k] + jnp.where(valid, m[k], 0.0) for k in sums}
+            return (st, sums, count + valid.astype(jnp.float32)), None
+
+        zeros = {k: jnp.zeros(()) for k in _metric_keys()}
+        (st, sums, count), _ = buffer_lib.replay(step, (lira_state, zeros, jnp.zeros(())), buf, perm,
+                                                 start, config.replay_chunk, config.batch_size)
+        return st, sums, count
+
+    replay_chunk = jax.jit(jax.vmap(_replay_one, in_axes=(0, 0, 0, None)), donate_argnums=(0,))
+    permute = jax.jit(jax.vmap(buffer_lib.epoch_permutation))
+
+    def learn(state: GroupState, key):
+        a = state.agents.planner.mean.shape[0]
+        size = int(jax.device_get(state.buffers.size[0]))
+        perm = permute(jax.random.split(key, a), state.buffers)
+        nb = buffer_lib.num_minibatches(size, config.batch_size)
+        lira_state = state.agents.lira
+        total = {k: np.zeros(a) for k in _metric_keys()}
+        count = np.zeros(a)
+        for start in range(0, nb, config.replay_chunk):
+            lira_state, sums, c = replay_chunk(lira_state, state.buffers, perm, jnp.int32(start))
+            sums, c = jax.device_get((sums, c))
+            for k in total:
+                total[k] += sums[k]
+            count += c
+        metrics = {k: v / np.maximum(count, 1) for k, v in total.items()}
+        metrics["train_steps"] = count
+        return state.replace(agents=state.agents.replace(lira=lira_state)), metrics
+
+    def collect(state: GroupState, key, progress=None):
+        """One episode per agent; the transitions are appended to each agent's buffer."""
+        planner, ro = rollout(state.agents.lira.params, state.agents.lira.hyper, key, progress)
+        buffers = store(state.buffers, ro.obs, ro.action, ro.disturbance, ro.reward)
+        return state.replace(agents=state.agents.replace(planner=planner), buffers=buffers), ro
+
+    return Trainer(agent=agent, env=env, config=config, init=init, collect=collect, learn=learn)
+
+
+def _metric_keys():
+    return ("loss", "l_m", "l_a", "gap", "lambda", "gamma", "slack", "residual", "kl", "mmb_mean", "mmb_mid")
+
+
+def episode_stats(ro: Rollout) -> dict:
+    """Per-agent episode numbers from a training rollout: score (return) and disturbance scale."""
+    r = np.asarray(ro.reward)
+    d = np.asarray(ro.disturbance)
+    return {"score": r.sum(axis=0), "dscale": d.std(axis=(0, 2))}
+
+
+# --------------------------------------------------------------------------------------------------
+# Evaluation episodes (used by lira_jax.evaluate)
+# --------------------------------------------------------------------------------------------------
+def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: str):
+    """``evaluate(params, hyper, disturbances [A, E, T, k], key) -> returns [A, E]`` without exploration.
+
+    host: native MuJoCo with a jitted policy per step; jit: one MJX ``lax.scan`` for all A × E episodes.
+    """
+    policy = _eval_policy(agent)
+
+    def step_fn(carry, obs, key, t):
+        params, hyper, planner = carry
+        planner, a = policy(params, hyper, planner, obs, key, t)
+        return (params, hyper, planner), a, jnp.zeros(a.shape[:-1] + (env.disturbance_size,))
+
+    if collect == "host":
+        step_host = jax.jit(step_fn)
+
+        def evaluate(params, hyper, disturbances, key, progress=None):
+            a, e = disturbances.shape[:2]
+            carry = (params, hyper, _planner_init(agent, (a, e)))
+            flat = np.asarray(disturbances).reshape(a * e, episode_length, -1)
+            _, ro = rollout_host(env, step_host, carry, key, (a, e), episode_length, disturbances=flat,
+                                 progress=progress)
+            return np.asarray(ro.reward).sum(0).reshape(a, e)
+    else:
+        @jax.jit
+        def _eval_jit(params, hyper, disturbances, key):
+            a, e = disturbances.shape[:2]
+            carry = (params, hyper, _planner_init(agent, (a, e)))
+            flat = disturbances.reshape(a * e, episode_length, -1)
+            _, ro = rollout_jit(env, step_fn, carry, key, (a, e), episode_length, disturbances=flat)
+            return ro.reward.sum(0).reshape(a, e)
+
+        def evaluate(params, hyper, disturbances, key, progress=None):
+            return np.asarray(_eval_jit(params, hyper, jnp.asarray(disturbances), key))
+
+    return evaluate
+
+
+# --------------------------------------------------------------------------------------------------
+# Files: incremental metrics (JSONL) and atomic JSON
+# --------------------------------------------------------------------------------------------------
+def write_json_atomic(path: str, obj) -> None:
+    """Write JSON to ``path`` via a temporary file and ``os.replace`` (never a half-written file)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, default=_json_default)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def append_jsonl(path: str, rows: Sequence[dict]) -> None:
+    """Append rows as complete lines with one ``write`` call, then fsync (a kill never splits a line)."""
+    data = "".join(json.dumps(r, default=_json_default) + "\n" for r in rows).encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_jsonl(path: str) -> list[dict]:
+    """Rows of a JSONL file; a torn last line (if any) is ignored."""
+    rows = []
+    if not os.path.exists(path):
+        return rows
+    with open(path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return rows
+
+
+# --------------------------------------------------------------------------------------------------
+# The episode loop with checkpoints and resume
+# --------------------------------------------------------------------------------------------------
+class RunExistsError(RuntimeError):
+    """A run directory already holds a checkpoint and --resume was not given."""
+
+
+def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, run_key, run_dir: str,
+              config: dict, resume: bool = False, progress: bool = True, desc: str = "train"):
+    """Train one group for ``trainer.config.episodes`` episodes, writing ``run_dir/metrics.jsonl`` (one line
+    per agent and episode) and orbax checkpoints in ``run_dir/checkpoints``; resume from the latest one.
+
+    ``labels[i]`` (e.g. task/condition/seed) is copied into every metrics row of agent i. Returns
+    ``(state, history)``. A resumed run produces the same numbers as an uninterrupted one: every random
+    number derives from ``run_key`` and the episode index, and the checkpoint holds the whole state.
+    """
+    from lira_jax.checkpoint import RunCheckpointer
+
+    cfg = trainer.config
+    os.makedirs(run_dir, exist_ok=True)
+    metrics_path = os.path.join(run_dir, "metrics.jsonl")
+    ckpt = RunCheckpointer(os.path.join(run_dir, "checkpoints"), config)
+    state = trainer.init(init_keys, hypers)
+    history: list[dict] = []
+    start = 0
+    latest = ckpt.latest_episode()
+    if latest is not None:
+        if not resume:
+            raise RunExistsError(f"{run_dir} already holds a checkpoint (episode {latest}); pass --resume "
+                                 "to continue it, or choose another --out directory")
+        agents, buffers, saved_key, meta = ckpt.restore(latest, state.agents, state.buffers)
+        if not np.array_equal(np.asarray(jax.random.key_data(saved_key)),
+                              np.asarray(jax.random.key_data(run_key))):
+            raise RuntimeError("checkpoint PRNG key differs from this run's key (same config fingerprint)")
+        state = GroupState(agents=agents, buffers=buffers)
+        history = meta["history"]
+        start = latest
+        # the metrics file may hold episodes after the checkpoint: rewrite it from the saved history
+        tmp = metrics_path + ".resume"
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        append_jsonl(tmp, history)
+        os.replace(tmp, metrics_path)
+    elif os.path.exists(metrics_path):
+        os.remove(metrics_path)
+
+    steps = cfg.episode_length
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=cfg.episodes, initial=start, desc=desc, unit="ep", dynamic_ncols=True)
+    try:
+        for ep in range(start, cfg.episodes):
+            k_collect, k_learn = jax.random.split(jax.random.fold_in(run_key, ep))
+            t0 = time.perf_counter()
+            state, ro = trainer.collect(state, k_collect)
+            stats = episode_stats(ro)
+            t1 = time.perf_counter()
+            state, m = trainer.learn(state, k_learn)
+            t2 = time.perf_counter()
+            rows = []
+            for i, lab in enumerate(labels):
+                row = {**lab, "agent": i, "episode": ep + 1, "score": float(stats["score"][i]),
+                       "dscale": float(stats["dscale"][i])}
+                row.update({k: float(v[i]) for k, v in m.items()})
+                row.update(wall_collect_s=t1 - t0, wall_learn_s=t2 - t1,
+                           env_steps_per_s=len(labels) * steps / max(t1 - t0, 1e-9))
+                rows.append(row)
+            append_jsonl(metrics_path, rows)
+            history.extend(rows)
+            if (ep + 1) % cfg.checkpoint_every == 0 or ep + 1 == cfg.episodes:
+                ckpt.save(ep + 1, state.agents, state.buffers, run_key, history)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(score=f"{np.mean(stats['score']):.1f}", lam=f"{np.mean(m['lambda']):.2f}",
+                                collect=f"{t1 - t0:.1f}s", learn=f"{t2 - t1:.1f}s")
+    finally:
+        if bar is not None:
+            bar.close()
+        ckpt.close()
+    return state, history
