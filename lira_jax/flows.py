@@ -7,14 +7,14 @@ sum it over event axes yourself (the RNF helpers below do).
 
 Four splines share one rational-linear core (Dolatabadi et al. 2020, spec/building-blocks.md §1.2-1.4):
 
-==================== ======================== ================ ================== ============
-function             domain -> range          tails            derivatives        raw numbers
-==================== ======================== ================ ================== ============
-``lrs``              [-B, B]^2                identity         K-1 (interior)     4K-1
-``transformable_lrs`` [-B, B]^2               identity         K-1 (interior)     4K-1
-``odd_lrs``          [0, B]^2 mirrored        identity         K (d_0..d_{K-1})   4K
-``box_lrs``          [-B, B] onto [-B, B]     none (clipped)   K+1 (all free)     4K+1
-==================== ======================== ================ ================== ============
+====================== ====================== ============== ================ ===========
+function               domain -> range        tails          derivatives      raw numbers
+====================== ====================== ============== ================ ===========
+``lrs``                [-B, B]^2              identity       K-1 (interior)   4K-1
+``transformable_lrs``  [-B, B]^2              identity       K-1 (interior)   4K-1
+``odd_lrs``            [0, B]^2 mirrored      identity       K (d_0..d_K-1)   4K
+``box_lrs``            [-B, B] onto [-B, B]   none (clamp)   K+1 (all free)   4K+1
+====================== ====================== ============== ================ ===========
 
 - ``lrs`` uses exactly the LRS paper's reference parameterization (hmdolatabadi/LRS_NF, spec §1.1):
   softmax widths/heights with minimum 1e-3, ``1e-3 + softplus`` derivatives padded with the tail
@@ -30,8 +30,9 @@ Numerics (spec §1.6): every branch is evaluated on clamped arguments (``where``
 gradient is 1 inside and 0 outside, unlike ``clip``'s 1/2 at ties) and then selected with ``where``,
 so the discarded branch is finite and ``jit``/``vmap``/``grad`` are finite everywhere, including at
 knots, at +-B, in the tails and at ``theta == lambda``. The rational branches are written in the
-algebraically equivalent "offset" forms ``y = y_a + ...`` / ``theta = lambda (y - y_a) / (...)``
-whose numerators and denominators are sums of non-negative terms (no cancellation in float32).
+algebraically equivalent "offset" forms ``y = y_k + ...``, ``y = y_{k+1} - ...`` (and likewise for
+the inverse) whose numerators and denominators are sums of non-negative terms: no cancellation in
+float32, and knots map exactly onto knots. Bins are picked with a one-hot sum (no gather).
 
 Raw parameter layout (``split_params``): the LRS_NF coupling layer's order along the last axis,
 ``[widths K | heights K | lambdas K | derivatives rest]``.

@@ -100,7 +100,7 @@ def test_mlp_shapes_and_param_counts():
     key = jax.random.PRNGKey(0)
     x = jnp.ones((5, 7, 30))
     net = nn.common_mlp(out=27)
-    params = net.init(key, x)
+    params = jax.jit(net.init)(key, x)
     y = jax.jit(net.apply)(params, x)
     assert y.shape == (5, 7, 27)
     # Dense(30,100) + RMSNorm(100) + Dense(100,100) + RMSNorm(100) + Dense(100,27)
@@ -108,8 +108,8 @@ def test_mlp_shapes_and_param_counts():
     assert set(params["params"]) == {"dense_0", "norm_0", "dense_1", "norm_1", "output"}
 
     small = nn.small_mlp(out=3 * 15)
-    sp = small.init(key, jnp.ones((3,)))
-    assert small.apply(sp, jnp.ones((3,))).shape == (45,)
+    sp = jax.jit(small.init)(key, jnp.ones((3,)))
+    assert jax.jit(small.apply)(sp, jnp.ones((3,))).shape == (45,)
     assert _count(sp) == (3 * 32 + 32) + (32 * 32 + 32) + (32 * 45 + 45)
     assert set(sp["params"]) == {"dense_0", "dense_1", "output"}
 
@@ -118,22 +118,30 @@ def test_norm_applied_before_activation():
     # With RMSNorm before Squish, scaling the input of a bias-free first layer by c > 0 leaves the
     # hidden activations unchanged (up to RMSNorm's epsilon): the output must not change.
     net = nn.MLP(hidden=(16,), out=3, activation="squish", norm=True)
-    params = net.init(jax.random.PRNGKey(1), jnp.ones(4))
-    x = jax.random.normal(jax.random.PRNGKey(2), (8, 4))
-    np.testing.assert_allclose(net.apply(params, x), net.apply(params, 50.0 * x), rtol=1e-4, atol=1e-4)
+    params = jax.jit(net.init)(jax.random.PRNGKey(1), jnp.ones(4))
+    x = np.random.default_rng(2).standard_normal((8, 4)).astype(np.float32)
+    xs = np.stack([x, 50.0 * x])
+    y = jax.jit(jax.vmap(net.apply, in_axes=(None, 0)))(params, xs)
+    np.testing.assert_allclose(y[0], y[1], rtol=1e-4, atol=1e-4)
     plain = nn.MLP(hidden=(16,), out=3, activation="squish", norm=False)
-    assert not np.allclose(plain.apply(params, x), plain.apply(params, 50.0 * x), atol=1e-2)
+    yp = jax.jit(jax.vmap(plain.apply, in_axes=(None, 0)))(params, xs)
+    assert not np.allclose(yp[0], yp[1], atol=1e-2)
 
 
 @pytest.mark.parametrize("factory", [nn.common_mlp, nn.small_mlp])
 def test_zero_init_output_is_exactly_zero(factory):
     net = factory(11, zero_init_output=True)
-    x = jax.random.normal(jax.random.PRNGKey(3), (6, 9))
-    params = net.init(jax.random.PRNGKey(4), x)
-    assert bool(jnp.all(net.apply(params, x) == 0.0))
-    # ... but gradients w.r.t. the output layer are non-zero, so it learns
-    g = jax.grad(lambda p: jnp.sum(net.apply(p, x) * jnp.arange(11.0)))(params)
-    assert float(jnp.abs(g["params"]["output"]["kernel"]).sum()) > 0
-    # without the flag the output is not zero
-    other = factory(11)
-    assert float(jnp.abs(other.apply(other.init(jax.random.PRNGKey(4), x), x)).max()) > 1e-3
+    other = factory(11)  # without the flag the output is not zero
+    x = np.random.default_rng(3).standard_normal((6, 9)).astype(np.float32)
+
+    @jax.jit
+    def run(key):
+        params = net.init(key, x)
+        # gradients w.r.t. the output layer are non-zero, so it learns
+        g = jax.grad(lambda p: jnp.sum(net.apply(p, x) * jnp.arange(11.0)))(params)
+        return net.apply(params, x), g["params"]["output"]["kernel"], other.apply(other.init(key, x), x)
+
+    y, g_out, y_other = run(jax.random.PRNGKey(4))
+    assert np.all(np.asarray(y) == 0.0)
+    assert np.abs(np.asarray(g_out)).sum() > 0
+    assert np.abs(np.asarray(y_other)).max() > 1e-3
