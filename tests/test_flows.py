@@ -522,6 +522,32 @@ def test_box_flow_distribution_equals_functional():
     assert np.abs(g).sum() > 0 and np.all(np.isfinite(g))
 
 
+@jax.jit
+def _vmapped_numbers(keys, d_max, alpha, bound, raw_box, raw_odd):
+    # conditions that differ only in numbers (d_max, alpha, bound) run as one vmapped program
+    def one(key, dm, a, b):
+        d, lp = F.box_flow_sample_and_log_prob(key, raw_box, d_max=dm, num_bins=K, alpha=a)
+        y = F.rnf_sample(key, 0.0, 1.0, raw_odd, kind="odd", num_bins=K, bound=b, alpha=a)
+        return d, lp - F.box_flow_log_prob(d, raw_box, d_max=dm, num_bins=K, alpha=a), y
+    return jax.vmap(one)(keys, d_max, alpha, bound)
+
+
+def test_traced_bound_and_alpha_vmap():
+    raw_box = _raw("box", n=3, std=1.0, seed=18)
+    raw_odd = _raw("odd", n=3, std=1.0, seed=19)
+    d_max = np.array([0.5, 2.0, 7.0], np.float32)
+    alpha = np.array([0.99, 0.5, 0.0], np.float32)
+    d, dlp, y = _np(_vmapped_numbers(jax.random.split(jax.random.PRNGKey(8), 3), d_max, alpha,
+                                     np.array([3.0, 2.0, 1.0], np.float32), raw_box, raw_odd))
+    assert d.shape == (3, 3) and y.shape == (3, 3)
+    assert np.all(np.abs(d) <= d_max[:, None])
+    np.testing.assert_allclose(dlp, 0.0, atol=1e-4)
+    # alpha = 0 is the identity: the sample is the base draw U(-7, 7) itself
+    z = np.asarray(jax.random.uniform(jax.random.split(jax.random.PRNGKey(8), 3)[2], (3,),
+                                      minval=-7.0, maxval=7.0))
+    np.testing.assert_allclose(d[2], z, atol=1e-5)
+
+
 # ------------------------------------------------------------------------------------------------
 # bookkeeping
 
