@@ -82,6 +82,8 @@ def parse_args(argv=None):
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
+    p.add_argument("--matmul-precision", default="highest", choices=["default", "high", "highest"],
+                   help="jax_default_matmul_precision (default highest: full float32, also on GPUs)")
     p.add_argument("--no-eval", action="store_true", help="train only")
     p.add_argument("--no-report", action="store_true", help="do not write summary.md / figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -144,7 +146,8 @@ def resolve(args) -> dict:
     tasks = list(TASKS) if args.task == "all" else [args.task]
     return {"preset": args.preset, "settings": dataclasses.asdict(pre), "tasks": tasks,
             "conditions": args.conditions, "seed": args.seed, "backend": args.backend,
-            "eval_backend": args.eval_backend, "out": args.out}
+            "eval_backend": args.eval_backend, "out": args.out,
+            "matmul_precision": args.matmul_precision}
 
 
 def groups_of(conditions, obs_dim, action_dim, disturbance_dim):
@@ -180,6 +183,7 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     from lira_jax import evaluate, lira, mpc, train
 
     s = Preset(**resolved["settings"])
+    jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
     out = resolved["out"]
     os.makedirs(out, exist_ok=True)
     train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
@@ -208,7 +212,10 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
             trainer = train.make_trainer(agent, env, tcfg)
             fp = {"task": task, "group": gname, "labels": labels,
                   "lira": {c: dataclasses.asdict(cfg) for c, cfg in members},
-                  "mpc": dataclasses.asdict(mpc_cfg), "train": dataclasses.asdict(tcfg),
+                  "mpc": dataclasses.asdict(mpc_cfg),
+                  # the episode count and checkpoint interval may change on --resume (extend a run)
+                  "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
+                            if k not in ("episodes", "checkpoint_every")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"]}
             run_key = jax.random.fold_in(jax.random.key(resolved["seed"] + 1), TASKS.index(task))
             t0 = time.perf_counter()

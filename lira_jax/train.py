@@ -20,6 +20,7 @@ Episode loop, metrics files, checkpoints and resume: :func:`run_group`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -239,7 +240,7 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
         rows = jax.tree.map(lambda x: jnp.swapaxes(jnp.asarray(x, jnp.float32), 0, 1), rows)
         return jax.vmap(buffer_lib.add)(buffers, rows)
 
-    def _replay_one(lira_state, buf, perm, start):
+    def _replay_one(lira_state, buf, perm, start, num_batches):
         def step(carry, rows, mask):
             st, sums, count = carry
             batch = lira.Batch(rows.s, rows.a, rows.s_next, rows.r, rows.d, mask)
@@ -250,10 +251,14 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
 
         zeros = {k: jnp.zeros(()) for k in _metric_keys()}
         (st, sums, count), _ = buffer_lib.replay(step, (lira_state, zeros, jnp.zeros(())), buf, perm,
-                                                 start, config.replay_chunk, config.batch_size)
+                                                 start, num_batches, config.batch_size)
         return st, sums, count
 
-    replay_chunk = jax.jit(jax.vmap(_replay_one, in_axes=(0, 0, 0, None)), donate_argnums=(0,))
+    # Two compiled chunk sizes: full chunks, then small ones for the rest of the epoch (≤ 7 padded steps).
+    small = min(8, config.replay_chunk)
+    replay_fns = {n: jax.jit(jax.vmap(functools.partial(_replay_one, num_batches=n), in_axes=(0, 0, 0, None)),
+                             donate_argnums=(0,))
+                  for n in sorted({config.replay_chunk, small})}
     permute = jax.jit(jax.vmap(buffer_lib.epoch_permutation))
 
     def learn(state: GroupState, key):
@@ -264,12 +269,15 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
         lira_state = state.agents.lira
         total = {k: np.zeros(a) for k in _metric_keys()}
         count = np.zeros(a)
-        for start in range(0, nb, config.replay_chunk):
-            lira_state, sums, c = replay_chunk(lira_state, state.buffers, perm, jnp.int32(start))
+        start = 0
+        while start < nb:
+            n = config.replay_chunk if nb - start >= config.replay_chunk else small
+            lira_state, sums, c = replay_fns[n](lira_state, state.buffers, perm, jnp.int32(start))
             sums, c = jax.device_get((sums, c))
             for k in total:
                 total[k] += sums[k]
             count += c
+            start += n
         metrics = {k: v / np.maximum(count, 1) for k, v in total.items()}
         metrics["train_steps"] = count
         return state.replace(agents=state.agents.replace(lira=lira_state)), metrics

@@ -1,0 +1,122 @@
+"""Cost of one training episode of the sweep (collection vs learning), 1 agent vs many vmapped agents.
+
+Paper settings by default (Tail3, 500 control steps, AccelMPPI with 1024 candidates and K = 4, batch 32).
+For each agent count and collection driver:
+- collection: one episode after a warm-up episode (compile excluded), seconds and control steps/s;
+- learning: one replay epoch over a buffer holding ``--fill`` transitions per agent, seconds and
+  train steps/s (after a warm-up epoch);
+- agent-episodes per second at that buffer size = agents / (collect + learn).
+
+    python scripts/bench_episode.py [--agents 1 36] [--collect host jit] [--steps 500] [--fill 10000]
+                                    [--out results/bench_episode_<platform>.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str):
+    import jax
+    import numpy as np
+
+    import envs.worm as worm
+    from lira_jax import agent as agent_lib
+    from lira_jax import lira, mpc, train
+
+    env = worm.make(task, "mujoco" if collect == "host" else "mjx")
+    conds = ["nominal", "full", "proposal"]
+    cfgs = [lira.preset(conds[i % 3], env.obs_size, env.action_size, env.disturbance_size) for i in range(agents)]
+    ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates))
+    cap = max(fill, steps) + steps
+    tr = train.make_trainer(ag, env, train.TrainConfig(episodes=1, episode_length=steps, buffer_capacity=cap,
+                                                        collect=collect, replay_chunk=64))
+    st = tr.init(jax.random.split(jax.random.key(0), agents), lira.stack_hypers([c.hyper() for c in cfgs]))
+    t0 = time.perf_counter()
+    st, _ = tr.collect(st, jax.random.key(1))
+    warm_collect = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    st, ro = tr.collect(st, jax.random.key(2))
+    collect_s = time.perf_counter() - t0
+    # fill the buffers to `fill` rows with copies of the collected episode (learning cost depends on size only)
+    while int(st.buffers.size[0]) < fill:
+        st = st.replace(buffers=_store_again(st.buffers, ro))
+    t0 = time.perf_counter()
+    st, m = tr.learn(st, jax.random.key(3))
+    warm_learn = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    st, m = tr.learn(st, jax.random.key(4))
+    learn_s = time.perf_counter() - t0
+    n_steps = float(np.mean(m["train_steps"]))
+    return dict(agents=agents, collect=collect, steps=steps, buffer_rows=int(st.buffers.size[0]),
+                candidates=candidates, first_collect_s=warm_collect, collect_s=collect_s,
+                control_steps_per_s=steps / collect_s, first_learn_s=warm_learn, learn_s=learn_s,
+                train_steps=n_steps, train_steps_per_s=n_steps / learn_s,
+                agent_episodes_per_s=agents / (collect_s + learn_s))
+
+
+def _store_again(buffers, ro):
+    import jax
+    import jax.numpy as jnp
+
+    from lira_jax import buffer as buffer_lib
+    from lira_jax.train import Transition
+
+    rows = Transition(s=ro.obs[:-1], a=ro.action, s_next=ro.obs[1:], r=ro.reward[..., None], d=ro.disturbance)
+    rows = jax.tree.map(lambda x: jnp.swapaxes(jnp.asarray(x, jnp.float32), 0, 1), rows)
+    return jax.jit(jax.vmap(buffer_lib.add))(buffers, rows)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agents", type=int, nargs="+", default=[1, 36])
+    ap.add_argument("--collect", nargs="+", default=["host", "jit"], choices=["host", "jit"])
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--fill", type=int, default=10_000, help="buffer rows per agent for the learning timing")
+    ap.add_argument("--candidates", type=int, default=1024)
+    ap.add_argument("--task", default="tail3")
+    ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    import jax
+
+    jax.config.update("jax_default_matmul_precision", args.precision)
+    dev = jax.devices()[0]
+    rows = []
+    for collect in args.collect:
+        for a in args.agents:
+            r = bench(a, collect, args.steps, args.fill, args.candidates, args.task)
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+    for collect in args.collect:
+        base = next((r for r in rows if r["collect"] == collect and r["agents"] == 1), None)
+        for r in rows:
+            if base and r["collect"] == collect:
+                r["speedup_vs_1_agent"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
+    out = args.out or f"results/bench_episode_{dev.platform}.json"
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
+                matmul_precision=args.precision, cpu_count=os.cpu_count())
+    with open(out, "w") as f:
+        json.dump(dict(info=info, rows=rows), f, indent=2)
+    md = [f"# One training episode ({info['device_kind']}, jax {info['jax']}, precision {args.precision})", "",
+          f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
+          f"over {args.fill} rows per agent in minibatches of 32.", "",
+          "| driver | agents | collect s | control steps/s | learn s | train steps/s | agent-episodes/s | speed-up vs 1 |",
+          "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['collect']} | {r['agents']} | {r['collect_s']:.2f} | {r['control_steps_per_s']:.0f} | "
+                  f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
+                  f"{r.get('speedup_vs_1_agent', float('nan')):.1f} |")
+    with open(out.replace(".json", ".md"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,110 @@
+"""Throughput of LiRA's train_step (Alg. 1 learning body) for 1 agent and for many vmapped agents.
+
+Tail3 sizes (obs 26, action 4, disturbance 3, reward 1), batch 32, the proposal condition; the
+36-agent case mixes nominal / full / proposal hypers (one compiled program, as in the sweep).
+Steps run inside ``lax.scan`` (how the training loop replays the buffer), timed after compile.
+
+    python scripts/bench_train_step.py [--agents 1 36] [--steps 2000] [--out results/bench_train_step_cpu.json]
+
+Writes JSON and a Markdown table next to it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lira_jax import lira
+
+OBS, ACT, DIST = 26, 4, 3
+
+
+def make_batches(key, steps, agents, n=32):
+    k = jax.random.split(key, 5)
+    shape = (steps, agents, n)
+    return lira.Batch(
+        s=jax.random.normal(k[0], shape + (OBS,)),
+        a=jax.random.uniform(k[1], shape + (ACT,), minval=-1, maxval=1),
+        s_next=jax.random.normal(k[2], shape + (OBS,)),
+        r=jax.random.normal(k[3], shape + (1,)),
+        d=0.3 * jax.random.uniform(k[4], shape + (DIST,), minval=-1, maxval=1),
+        mask=jnp.ones(shape, bool))
+
+
+def bench(agents: int, steps: int, repeats: int):
+    L = lira.learner(lira.preset("proposal", OBS, ACT, DIST))
+    conds = ["nominal", "full", "proposal"]
+    hyper = lira.stack_hypers([lira.preset(conds[i % 3], OBS, ACT, DIST).hyper() for i in range(agents)])
+    states = jax.jit(jax.vmap(L.init))(jax.random.split(jax.random.key(0), agents), hyper)
+    batches = make_batches(jax.random.key(1), steps, agents)
+
+    @jax.jit
+    def run(states, batches):
+        def body(st, b):
+            st, m = jax.vmap(L.train_step)(st, b)
+            return st, m["loss"]
+        return jax.lax.scan(body, states, batches)
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(run(states, batches))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(run(out[0], batches))
+        times.append(time.perf_counter() - t0)
+    med = float(np.median(times))
+    return dict(agents=agents, steps=steps, repeats=repeats, compile_plus_first_s=compile_s,
+                seconds_median=med, train_steps_per_s=steps / med,
+                agent_steps_per_s=steps * agents / med, ms_per_step=1e3 * med / steps,
+                finite=bool(jnp.all(jnp.isfinite(out[1]))))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agents", type=int, nargs="+", default=[1, 36])
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    jax.config.update("jax_default_matmul_precision", args.precision)
+    dev = jax.devices()[0]
+    info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
+                matmul_precision=args.precision, host=platform.node(), cpu_count=os.cpu_count())
+    rows = []
+    for a in args.agents:
+        r = bench(a, args.steps, args.repeats)
+        print(json.dumps(r))
+        rows.append(r)
+    base = next((r for r in rows if r["agents"] == 1), None)
+    if base:
+        for r in rows:
+            r["speedup_agent_steps_vs_1"] = r["agent_steps_per_s"] / base["agent_steps_per_s"]
+    result = dict(info=info, rows=rows)
+    out = args.out or f"results/bench_train_step_{dev.platform}.json"
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(result, f, indent=2)
+    md = [f"# train_step throughput ({info['device_kind']}, {info['platform']}, jax {info['jax']}, "
+          f"matmul precision {args.precision})", "",
+          "Tail3 sizes (obs 26, action 4, disturbance 3), batch 32, steps inside lax.scan, median of "
+          f"{args.repeats} runs of {args.steps} steps after compile.", "",
+          "| agents | train steps/s | agent-steps/s | ms/step | speed-up (agent-steps) vs 1 |",
+          "|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['agents']} | {r['train_steps_per_s']:.0f} | {r['agent_steps_per_s']:.0f} | "
+                  f"{r['ms_per_step']:.3f} | {r.get('speedup_agent_steps_vs_1', float('nan')):.1f} |")
+    with open(out.replace(".json", ".md"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

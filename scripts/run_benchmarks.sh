@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Run the benchmark scripts of issues 2-5 on the current machine and put their JSON/Markdown in OUTDIR.
+#   bash scripts/run_benchmarks.sh OUTDIR [part]      part: train_step | mpc | env | episode | all (default)
+# On the GPU machine (see ../shared/device/README.md) run it after installing the carried wheels.
+set -u
+out=${1:?usage: run_benchmarks.sh OUTDIR [part]}
+part=${2:-all}
+mkdir -p "$out"
+py=${PYTHON:-python3}
+plat=$($py -c 'import jax; print(jax.devices()[0].platform)' 2>/dev/null)
+run() { echo "== $*"; "$@" 2>&1 | grep -v -i "warp" | tail -40; }
+if [[ $part == all || $part == train_step ]]; then
+  run $py scripts/bench_train_step.py --agents 1 36 --steps 2000 --out "$out/bench_train_step_$plat.json"
+fi
+if [[ $part == all || $part == mpc ]]; then
+  run $py scripts/bench_mpc.py --out "$out/bench_mpc_$plat.json"
+fi
+if [[ $part == all || $part == env ]]; then
+  run $py scripts/bench_env.py --out "$out/bench_env_$plat.json" --md "$out/bench_env_$plat.md"
+fi
+if [[ $part == all || $part == episode ]]; then
+  run $py scripts/bench_episode.py --agents 1 36 --collect host jit --steps ${EPISODE_STEPS:-200} \
+      --fill 10000 --out "$out/bench_episode_$plat.json"
+fi

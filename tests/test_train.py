@@ -1,0 +1,178 @@
+"""End-to-end tests of the training loop and the sweep (issue 5), on the smoke preset with native MuJoCo.
+
+- the smoke preset end to end: train, checkpoint, evaluate, report;
+- resume after an interruption equals an uninterrupted run (bitwise on CPU), including a run killed
+  with SIGKILL in the middle;
+- every stored transition is replayed exactly once per episode;
+- the metrics file stays valid after a kill; a checkpoint of another config is refused.
+
+All runs share one configuration so that the JAX persistent compilation cache (a temporary directory,
+also used by the subprocess) compiles each program once.
+"""
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EPISODES = 3
+SMOKE_ARGS = ["--preset", "smoke", "--conditions", "nominal,proposal", "--no-progress"]
+VOLATILE = ("wall_collect_s", "wall_learn_s", "env_steps_per_s")
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    import jax
+
+    d = str(tmp_path_factory.mktemp("jax_cache"))
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return d
+
+
+def _sweep(out, *extra, episodes=EPISODES):
+    from lira_jax import sweep
+
+    args = sweep.parse_args(SMOKE_ARGS + ["--out", str(out), "--episodes", str(episodes), *extra])
+    return sweep.run(sweep.resolve(args), resume=args.resume, progress=False,
+                     do_eval=not args.no_eval, do_report=not args.no_report)
+
+
+def _rows(out):
+    from lira_jax.train import read_jsonl
+
+    return [{k: v for k, v in r.items() if k not in VOLATILE}
+            for r in read_jsonl(os.path.join(out, "tail3", "main", "metrics.jsonl"))]
+
+
+def _final_params(out):
+    """Parameters and buffers restored from the last checkpoint (as flat numpy arrays)."""
+    import orbax.checkpoint as ocp
+
+    mgr = ocp.CheckpointManager(os.path.join(out, "tail3", "main", "checkpoints"),
+                                item_names=("state", "buffers", "meta"))
+    step = mgr.latest_step()
+    restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                         buffers=ocp.args.StandardRestore()))
+    mgr.close()
+    import jax
+
+    return step, [np.asarray(x) for x in jax.tree.leaves((restored["state"], restored["buffers"]))]
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory, cache_dir):
+    out = tmp_path_factory.mktemp("ref")
+    summary = _sweep(out)
+    return out, summary
+
+
+def test_smoke_end_to_end(reference_run):
+    out, summary = reference_run
+    task = os.path.join(out, "tail3")
+    rows = _rows(out)
+    agents = 2  # nominal + proposal, 1 seed each
+    assert len(rows) == EPISODES * agents
+    assert {r["condition"] for r in rows} == {"nominal", "proposal"}
+    # every stored transition is replayed exactly once per episode: ceil(16 e / 32) minibatches
+    for r in rows:
+        assert r["train_steps"] == math.ceil(16 * r["episode"] / 32)
+        assert all(np.isfinite(r[k]) for k in ("score", "l_m", "l_a", "gap", "lambda", "kl"))
+    nominal = [r for r in rows if r["condition"] == "nominal"]
+    assert all(r["lambda"] == 1.0 and r["dscale"] < 0.2 / 3 * 3 for r in nominal)
+    with open(os.path.join(task, "main", "eval.json")) as f:
+        ev = json.load(f)
+    assert set(ev["returns"]) == {"nominal", "brownian3", "brownian6"}
+    assert np.asarray(ev["returns"]["brownian6"]).shape == (agents, 2)
+    md = open(os.path.join(task, "summary.md")).read()
+    for needle in ("Test performance", "eq:metric", "Table \"balance\"", "learn_lambda.png"):
+        assert needle in md
+    for fig in ("learn_score.png", "learn_gap.png", "learn_lambda.png", "learn_dscale.png",
+                "test_performance.png"):
+        assert os.path.getsize(os.path.join(task, fig)) > 1000
+    with open(os.path.join(task, "summary.json")) as f:
+        s = json.load(f)
+    assert set(s["eval"]["metric"]) == {"nominal", "proposal"}
+    assert "tail3/main" in summary and summary["tail3/main"]["agents"] == agents
+
+
+def test_existing_run_needs_resume_and_config_must_match(reference_run, cache_dir):
+    from lira_jax.checkpoint import ConfigMismatchError
+    from lira_jax.train import RunExistsError
+
+    out, _ = reference_run
+    with pytest.raises(RunExistsError, match="--resume"):
+        _sweep(out, "--no-eval", "--no-report")
+    with pytest.raises(ConfigMismatchError, match="different configuration"):
+        _sweep(out, "--resume", "--seed", "7", "--no-eval", "--no-report")
+
+
+def test_resume_equals_uninterrupted(reference_run, tmp_path, cache_dir):
+    ref_out, _ = reference_run
+    out = tmp_path / "resumed"
+    _sweep(out, "--no-eval", "--no-report", episodes=2)  # "interrupted" after 2 episodes
+    # a torn state: the metrics file already has episode 3 of a crashed attempt, the checkpoint not
+    from lira_jax.train import append_jsonl
+    append_jsonl(os.path.join(out, "tail3", "main", "metrics.jsonl"), [{"episode": 3, "bogus": True}])
+    _sweep(out, "--resume", "--no-eval", "--no-report")
+    assert _rows(out) == _rows(ref_out)
+    s1, p1 = _final_params(ref_out)
+    s2, p2 = _final_params(out)
+    assert s1 == s2 == EPISODES
+    assert len(p1) == len(p2)
+    for a, b in zip(p1, p2):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.slow
+def test_kill_then_resume(reference_run, tmp_path, cache_dir):
+    """SIGKILL a sweep mid-run: the metrics file parses line by line; --resume completes the run and
+    gives the uninterrupted run's numbers."""
+    ref_out, _ = reference_run
+    out = tmp_path / "killed"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+               PYTHONPATH=ROOT)
+    cmd = [sys.executable, "-m", "lira_jax.sweep", *SMOKE_ARGS, "--out", str(out), "--episodes", str(EPISODES),
+           "--no-eval", "--no-report"]
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    metrics = os.path.join(out, "tail3", "main", "metrics.jsonl")
+    ckpt1 = os.path.join(out, "tail3", "main", "checkpoints", "1")
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.exists(os.path.join(ckpt1, "commit_success.txt")) or (
+                os.path.isdir(ckpt1) and not any(n.startswith(".") or "tmp" in n for n in os.listdir(ckpt1))):
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the sweep ended before it could be killed: " + proc.stderr.read().decode()[-2000:]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with open(metrics) as f:
+        lines = f.read().splitlines()
+    assert lines, "nothing was written before the kill"
+    for line in lines:
+        json.loads(line)  # every line is complete JSON
+    _sweep(out, "--resume", "--no-eval", "--no-report")
+    assert _rows(out) == _rows(ref_out)
+    for a, b in zip(_final_params(ref_out)[1], _final_params(out)[1]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_cli_rejects_bad_arguments_before_compiling(capsys):
+    from lira_jax import sweep
+
+    for bad, needle in ((["--task", "tail5"], "--task"), (["--conditions", "nominal,adv"], "unknown adv"),
+                        (["--seeds", "0"], "--seeds"), (["--preset", "huge"], "--preset"),
+                        (["--backend", "gpu"], "--backend"), (["--conditions", "full,full"], "duplicates")):
+        with pytest.raises(SystemExit) as e:
+            sweep.parse_args(bad)
+        assert e.value.code == 2
+        assert needle in capsys.readouterr().err
