@@ -349,7 +349,7 @@ def make(task: str = "tail3", backend: str = "mjx", *, nthread: int | None = Non
 
     ``options`` are :class:`WormConfig` fields (e.g. ``head_max_torque=5.0, iterations=4``).
     ``nthread`` (native backend only): worker threads for ``step_batch`` (default: CPU count, at
-    most 16; batches below 2 threads' worth of worms run on the calling thread).
+    most 16; every thread gets at least 4 worms, so batches below 8 run on the calling thread).
     """
     if backend not in BACKENDS:
         raise ValueError(f"make: backend={backend!r}; allowed: {BACKENDS}")
@@ -527,7 +527,9 @@ def _make_native(config: WormConfig, nthread: int | None) -> Env:
                               axis=1)
         qpos = np.empty((n, nq))
         qvel = np.empty((n, nv))
-        workers = min(nthread, n // 2)  # mj_step releases the GIL; tiny batches stay on this thread
+        # mj_step releases the GIL; at least 4 worms (~0.4 ms of work) per task, or the thread handoff
+        # costs more than it saves; batches below 8 stay on this thread
+        workers = min(nthread, n // 4)
         if workers <= 1:
             _advance(datas, ctrl, qpos, qvel, 0, n)
         else:

@@ -110,9 +110,20 @@ def bench_native(task: str, batch: int, nthread: int, steps: int | None) -> dict
             "ms_per_control_step": 1e3 * wall / steps, "control_steps_per_s": batch * steps / wall}
 
 
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return _platform.processor() or _platform.machine()
+
+
 def markdown(res: dict) -> str:
     head = (f"{res['device_kind']} ({res['platform']}), jax {res['jax_version']}, mujoco {res['mujoco_version']}, "
-            f"{res['cpu_count']} CPU cores, task {res['task']}, matmul precision {res['matmul_precision']}")
+            f"{res['cpu_count']} CPU cores ({res['host_cpu']}), task {res['task']}, matmul precision {res['matmul_precision']}")
     lines = [f"Device: {head}", "",
              "| backend | mode | batch | threads | ms / control step | worm control steps / s |",
              "|---|---|---|---|---|---|"]
@@ -155,7 +166,8 @@ def main(argv=None) -> dict:
     nthreads = _ints(args.nthreads) if args.nthreads else sorted({1, min(cpu_count, 16)})
     res = {"platform": dev.platform, "device_kind": dev.device_kind, "jax_version": jax.__version__,
            "mujoco_version": mujoco.__version__, "python": _platform.python_version(), "cpu_count": cpu_count,
-           "host": _platform.processor() or _platform.machine(), "matmul_precision": args.matmul_precision,
+           "host_cpu": _cpu_model(),
+           "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None, "matmul_precision": args.matmul_precision,
            "task": args.task, "physics_steps_per_control_step": 5, "runs": [], "mjx_sweep": [],
            "sweep_batch": args.sweep_batch}
     backends = args.backends.split(",")

@@ -13,7 +13,7 @@ Shows that forward locomotion is possible and learnable with the chosen torques 
 Prints Markdown tables (forward displacement of the head tip, mean speed, return = 100 × displacement
 in cm) and writes them to ``--out`` as JSON if given.
 
-    python scripts/gait_demo.py                    # episodes, all tasks (≈ 1 min on one core)
+    python scripts/gait_demo.py                    # episodes, all tasks (≈ 30 s on one core)
     python scripts/gait_demo.py --mpc --mpc-steps 100 --tasks tail3
 """
 
