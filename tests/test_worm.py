@@ -270,11 +270,19 @@ def _mjx_rollout(env, key, a, d, t0=0):
     return [np.asarray(x) for x in jax.jit(run)(key, a, d)]
 
 
+def _enable_x64():
+    if hasattr(jax, "enable_x64"):  # jax >= 0.8
+        return jax.enable_x64(True)
+    from jax.experimental import enable_x64  # older jax
+
+    return enable_x64()
+
+
 def test_backend_agreement_float64():
     """Identical semantics: in float64 the two backends agree to round-off (measured ~1e-13) for 50
     control steps; tolerance 1e-9 on qpos."""
     key = jax.random.PRNGKey(8)
-    with jax.enable_x64(True):
+    with _enable_x64():
         envm = worm.make("tail3", "mjx")
         envn = worm.make("tail3", "mujoco", nthread=1)
         a, d = _agreement_inputs(envn)
