@@ -62,7 +62,7 @@ class WormConfig:
     radius: float = 0.04
     joint_range_deg: float = 30.0
     # -- actuation (paper: tail max torque = half the head's) --
-    head_max_torque: float = 10.0
+    head_max_torque: float = 25.0
     tail_torque_ratio: float = 0.5
     joint_damping: float = 1.0
     joint_armature: float = 0.05
@@ -605,3 +605,45 @@ def _jnp():
     import jax.numpy as jnp
 
     return jnp
+
+
+# ----------------------------------------------------------------------------------------------------
+# Fixed data statistics for input/output normalization of learned models
+# ----------------------------------------------------------------------------------------------------
+
+_STATS_CACHE: dict = {}
+
+
+def data_statistics(task: str = "tail3", *, worms: int = 16, steps: int = 300, seed: int = 0,
+                    **options) -> dict:
+    """Per-dimension statistics of the task's data under smooth random actions and nominal noise.
+
+    A fixed, deterministic rollout (native MuJoCo; ``worms`` × ``steps`` control steps of
+    a_t = clip(0.7 a_{t-1} + 0.5 ε), d ~ N(0, σ0) clipped to 3σ0) gives ``obs_mean``, ``obs_std`` (of s)
+    and ``delta_std`` (of s' − s and of r, concatenated: the output scale of a residual model). Used
+    to normalize the world model's inputs and outputs (a deviation, docs/deviations.md); cached.
+    """
+    key = (task, worms, steps, seed, tuple(sorted(options.items())))
+    if key in _STATS_CACHE:
+        return _STATS_CACHE[key]
+    import jax
+
+    env = make(task, "mujoco", nthread=1, **options)
+    rng = np.random.default_rng(seed)
+    s = env.reset_batch(jax.random.PRNGKey(seed), worms)
+    a = np.zeros((worms, env.action_size))
+    obs, deltas = [], []
+    sigma0 = 0.2 / 3
+    for _ in range(steps):
+        a = np.clip(0.7 * a + 0.5 * rng.standard_normal(a.shape), -1, 1)
+        d = np.clip(sigma0 * rng.standard_normal((worms, env.disturbance_size)), -3 * sigma0, 3 * sigma0)
+        o = s.obs.copy()
+        s = env.step_batch(s, a, d)
+        obs.append(o)
+        deltas.append(np.concatenate([s.obs - o, s.reward[:, None]], axis=1))
+    obs, deltas = np.concatenate(obs), np.concatenate(deltas)
+    floor = 1e-3
+    out = {"obs_mean": obs.mean(0).tolist(), "obs_std": np.maximum(obs.std(0), floor).tolist(),
+           "delta_std": np.maximum(deltas.std(0), floor).tolist()}
+    _STATS_CACHE[key] = out
+    return out

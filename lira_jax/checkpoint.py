@@ -49,13 +49,34 @@ def _trim_buffers(buffers: buffer_lib.Buffer):
     sizes = np.asarray(jax.device_get(buffers.size))
     n = int(sizes.max()) if sizes.size else 0
     data = jax.tree.map(lambda x: np.asarray(jax.device_get(x[:, :max(n, 1)])), buffers.data)
-    return {"data": serialization.to_state_dict(data), "size": sizes, "pos": np.asarray(buffers.pos)}
+    return {"data": serialization.to_state_dict(data), "size": sizes, "pos": np.asarray(buffers.pos),
+            "capacity": np.asarray(buffers.capacity)}
 
 
 def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
+    """Rebuild full-capacity buffers. Same capacity: exact. Another capacity (a run extended with more
+    episodes): rows are re-laid oldest-first, which needs every agent's rows to fit."""
     data_like = like.data
+    cap = like.capacity
+    size = np.asarray(saved["size"])
+    pos = np.asarray(saved["pos"])
+    old_cap = int(saved.get("capacity", cap))
     rows = serialization.from_state_dict(jax.tree.map(lambda x: np.asarray(x[:, :1]), data_like),
                                          saved["data"])
+    if old_cap != cap:
+        if np.any(size > cap):
+            raise ValueError(f"checkpoint buffers hold {int(size.max())} rows, which do not fit a buffer of "
+                             f"capacity {cap}")
+
+        def oldest_first(x):
+            out = np.array(x)
+            for i in range(x.shape[0]):
+                if pos[i] != size[i]:  # the ring was full: the oldest row sits at pos
+                    out[i, : size[i]] = np.roll(x[i, : size[i]], -int(pos[i]), axis=0)
+            return out
+
+        rows = jax.tree.map(oldest_first, rows)
+        pos = size % cap
 
     def pad(x_like, x):
         full = np.zeros(x_like.shape, x_like.dtype)
@@ -63,8 +84,7 @@ def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
         return jnp.asarray(full)
 
     data = jax.tree.map(pad, data_like, rows)
-    return buffer_lib.Buffer(data=data, size=jnp.asarray(saved["size"], jnp.int32),
-                             pos=jnp.asarray(saved["pos"], jnp.int32))
+    return buffer_lib.Buffer(data=data, size=jnp.asarray(size, jnp.int32), pos=jnp.asarray(pos, jnp.int32))
 
 
 class RunCheckpointer:

@@ -29,6 +29,7 @@ compiles.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple, Optional
@@ -40,7 +41,7 @@ import optax
 
 from lira_jax import adversary as adv_lib
 from lira_jax import constraints
-from lira_jax.model import WorldModel, log_prob_aware, log_prob_marginal
+from lira_jax.model import WorldModel, log_prob_aware, log_prob_marginal, normalize_state
 from lira_jax.nn import common_mlp
 from lira_jax.optim import adaterm
 
@@ -87,6 +88,10 @@ class LiRAConfig:
     transformability: float = 0.99
     residual_model: bool = True
     learning_rate: float = 1e-3
+    # fixed data statistics for input/output normalization (tuples; empty = none; docs/deviations.md)
+    input_shift: tuple = ()
+    input_scale: tuple = ()
+    output_scale: tuple = ()
     # numbers
     rho: float = 1.5
     beta: float = 1e-3
@@ -129,6 +134,14 @@ class LiRAConfig:
         need(_finite(self.gamma_init) and 0.0 < self.gamma_init < 1.0, "gamma_init", "a number in (0, 1)")
         need(self.slack_max is None or (_finite(self.slack_max) and self.slack_max > 0), "slack_max",
              "None (= rho) or a finite number > 0")
+        for f, n in (("input_shift", self.obs_dim), ("input_scale", self.obs_dim),
+                     ("output_scale", self.obs_dim + self.reward_dim)):
+            v = getattr(self, f)
+            need(isinstance(v, tuple) and (len(v) == 0 or len(v) == n) and all(_finite(x) for x in v),
+                 f, f"an empty tuple or a tuple of {n} finite numbers")
+        for f in ("input_scale", "output_scale"):
+            need(all(x > 0 for x in getattr(self, f)), f, "positive numbers")
+        need(not self.input_shift or self.input_scale, "input_shift", "empty unless input_scale is given")
         if self.state_dependent_lambda and self.lam is not None:
             raise ValueError("LiRAConfig.state_dependent_lambda=True needs lam=None (a learned λ(s; ζ)); "
                              f"got lam={self.lam!r}")
@@ -144,7 +157,7 @@ class LiRAConfig:
         """The fields that change the compiled program; configs with equal structure can be vmapped."""
         names = ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "flow", "adversary_gradient",
                  "state_dependent_lambda", "num_bins", "rnf_bound", "transformability",
-                 "residual_model", "learning_rate")
+                 "residual_model", "learning_rate", "input_shift", "input_scale", "output_scale")
         return tuple((n, getattr(self, n)) for n in names)
 
     def hyper(self) -> "LiRAHyper":
@@ -276,7 +289,10 @@ def learner(config: LiRAConfig) -> Learner:
         raise TypeError(f"learner: expected a LiRAConfig, got {type(config).__name__}")
     model = WorldModel(obs_dim=config.obs_dim, reward_dim=config.reward_dim, num_bins=config.num_bins,
                        flow=config.flow, bound=config.rnf_bound,
-                       transformability=config.transformability, residual=config.residual_model)
+                       transformability=config.transformability, residual=config.residual_model,
+                       input_shift=config.input_shift, input_scale=config.input_scale,
+                       output_scale=config.output_scale)
+    norm = functools.partial(normalize_state, config)  # the state as the adversary, Δ and λ(s) see it
     adversary = adv_lib.Adversary(disturbance_dim=config.disturbance_dim, num_bins=config.num_bins,
                                   transformability=config.transformability)
     slack_net = common_mlp(1)
@@ -311,7 +327,7 @@ def learner(config: LiRAConfig) -> Learner:
         if lambda_net is None:
             learned = constraints.bounded(params["lambda"])
         else:
-            learned = constraints.bounded(lambda_net.apply(params["lambda"], s)[..., 0])
+            learned = constraints.bounded(lambda_net.apply(params["lambda"], norm(s))[..., 0])
         return jnp.where(hyper.learn_lambda > 0, learned, hyper.lambda_fixed)
 
     def gamma_value(params, hyper):
@@ -320,7 +336,7 @@ def learner(config: LiRAConfig) -> Learner:
     def disturb(params, hyper, s, key):
         """d ~ ϖ(d | s; φ) for data collection (the prior N(0, σ0) clipped to d_max when β = ∞)."""
         k_flow, k_prior = jax.random.split(key)
-        raw = adversary.apply(params["adversary"], s)
+        raw = adversary.apply(params["adversary"], norm(s))
         d_flow, _ = adv_lib.sample(adversary, raw, k_flow, hyper.d_max)
         d_prior = adv_lib.prior_sample(k_prior, d_flow.shape, hyper.sigma0, hyper.d_max)
         return jnp.where(hyper.learn_adversary > 0, d_flow, d_prior)
@@ -332,7 +348,7 @@ def learner(config: LiRAConfig) -> Learner:
         loc, scale = model.apply(params["model"], batch.s, batch.a, method=WorldModel.marginal)
 
         # Adversary: HRG (eq:hrg) or the likelihood-ratio alternative (−HRG ablation)
-        raw_adv = adversary.apply(params["adversary"], batch.s)
+        raw_adv = adversary.apply(params["adversary"], norm(batch.s))
         if config.adversary_gradient == "hrg":
             d_hat, log_q = adv_lib.hrg(adversary, raw_adv, batch.d, hyper.d_max)
             d_hat = jnp.where(learn_adv, d_hat, batch.d)  # prior adversary: no graph to φ
@@ -373,7 +389,7 @@ def learner(config: LiRAConfig) -> Learner:
 
         # λ and the slack (eq:light_robust, eq:slack, Alg. 1)
         gap = sg(constraints.light_robust_gap(lp_a, lp_m))
-        delta = constraints.slack(slack_net.apply(params["slack"], batch.s)[..., 0], hyper.slack_max)
+        delta = constraints.slack(slack_net.apply(params["slack"], norm(batch.s))[..., 0], hyper.slack_max)
         residual = constraints.light_robust_residual(gap, hyper.rho, delta)
         loss_lambda = hyper.learn_lambda * constraints.lambda_loss(lam_n, residual, mask)
         loss_eta = hyper.learn_lambda * constraints.slack_loss(gap, hyper.rho, delta, lam_n,

@@ -37,6 +37,10 @@ class WorldModel(linen.Module):
       transformability: α of the RNF (paper: 0.99).
       residual: predict s' as s + f(s, a) (a deviation, docs/deviations.md); rewards are never residual.
       min_scale: floor added to the Gaussian scale.
+      input_shift, input_scale: fixed per-dimension statistics of s ([obs_dim] tuples, or empty for
+        none); the network sees (s − shift) / scale (a deviation, docs/deviations.md).
+      output_scale: fixed per-dimension scale of the outputs ([obs_dim + reward_dim], or empty): the
+        network's location (residual s' − s and r) and scale outputs are multiplied by it.
     """
 
     obs_dim: int
@@ -47,6 +51,9 @@ class WorldModel(linen.Module):
     transformability: float = 0.99
     residual: bool = True
     min_scale: float = 1e-3
+    input_shift: tuple = ()
+    input_scale: tuple = ()
+    output_scale: tuple = ()
 
     @property
     def out_dim(self) -> int:
@@ -64,13 +71,16 @@ class WorldModel(linen.Module):
 
     def marginal(self, s, a):
         """(loc, scale) of p_w(y | s, a; θ), y = [s', r]; shapes [..., obs_dim + reward_dim]."""
-        h = self.base(jnp.concatenate([s, a], axis=-1))
+        h = self.base(jnp.concatenate([normalize_state(self, s), a], axis=-1))
         loc, raw_scale = jnp.split(h, 2, axis=-1)
+        scale = squareplus(raw_scale)
+        if self.output_scale:
+            out_scale = jnp.asarray(self.output_scale, loc.dtype)
+            loc, scale = loc * out_scale, scale * out_scale
         if self.residual:
             pad = jnp.zeros(s.shape[:-1] + (self.reward_dim,), s.dtype)
             loc = loc + jnp.concatenate([s, pad], axis=-1)
-        scale = squareplus(raw_scale) + self.min_scale
-        return loc, scale
+        return loc, scale + self.min_scale
 
     def rnf_params(self, d):
         """Raw spline parameters [..., out_dim, P] of the RNF conditioned on the disturbance d."""
@@ -80,6 +90,14 @@ class WorldModel(linen.Module):
     def __call__(self, s, a, d):
         loc, scale = self.marginal(s, a)
         return loc, scale, self.rnf_params(d)
+
+
+def normalize_state(stats, s):
+    """(s − input_shift) / input_scale with the fixed statistics of ``stats`` (identity when empty)."""
+    if stats.input_scale:
+        shift = jnp.asarray(stats.input_shift, s.dtype) if stats.input_shift else 0.0
+        return (s - shift) / jnp.asarray(stats.input_scale, s.dtype)
+    return s
 
 
 def split_target(model: WorldModel, y):

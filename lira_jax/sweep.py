@@ -33,7 +33,7 @@ BACKENDS = ("auto", "mujoco", "mjx")
 class Preset:
     episodes: int
     episode_length: int
-    buffer_capacity: int
+    buffer_capacity: int  # 0: enough for every episode (episodes × episode_length)
     num_candidates: int
     iterations: int
     eval_trials: int
@@ -45,10 +45,10 @@ class Preset:
 
 PRESETS = {
     # CI: exercises every stage (train, checkpoint, resume, evaluate, report) in seconds
-    "smoke": Preset(episodes=2, episode_length=16, buffer_capacity=64, num_candidates=32, iterations=2,
+    "smoke": Preset(episodes=2, episode_length=16, buffer_capacity=0, num_candidates=32, iterations=2,
                     eval_trials=2, seeds=1, replay_chunk=4),
     # the default: a few minutes on a 2-core CPU, long enough for the scores to rise
-    "quick": Preset(episodes=12, episode_length=200, buffer_capacity=2400, num_candidates=128, iterations=4,
+    "quick": Preset(episodes=12, episode_length=200, buffer_capacity=0, num_candidates=128, iterations=4,
                     eval_trials=4, seeds=2, replay_chunk=32),
     # the paper's protocol (app:worm, app:learn, app:mpc, section "Numerical verification")
     "paper": Preset(episodes=200, episode_length=500, buffer_capacity=102_400, num_candidates=1024,
@@ -84,6 +84,12 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
     p.add_argument("--matmul-precision", default="highest", choices=["default", "high", "highest"],
                    help="jax_default_matmul_precision (default highest: full float32, also on GPUs)")
+    p.add_argument("--no-normalize", action="store_true",
+                   help="feed raw states to the networks (the paper; default: fixed per-dimension data "
+                        "statistics normalize inputs and outputs, docs/deviations.md)")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="stop (after checkpointing) once this many seconds have passed; exit code 3; "
+                        "continue with --resume")
     p.add_argument("--no-eval", action="store_true", help="train only")
     p.add_argument("--no-report", action="store_true", help="do not write summary.md / figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -118,6 +124,8 @@ def validate(args) -> None:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise UsageError(f"--time-limit {args.time_limit}: must be > 0 seconds")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
     if args.backend not in BACKENDS:
@@ -143,21 +151,23 @@ def resolve(args) -> dict:
         seeds=args.seeds or pre.seeds,
         eval_trials=args.eval_trials or pre.eval_trials,
         checkpoint_every=args.checkpoint_every or pre.checkpoint_every)
+    if pre.buffer_capacity == 0:
+        pre = dataclasses.replace(pre, buffer_capacity=pre.episodes * pre.episode_length)
     tasks = list(TASKS) if args.task == "all" else [args.task]
     return {"preset": args.preset, "settings": dataclasses.asdict(pre), "tasks": tasks,
             "conditions": args.conditions, "seed": args.seed, "backend": args.backend,
             "eval_backend": args.eval_backend, "out": args.out,
-            "matmul_precision": args.matmul_precision}
+            "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize}
 
 
-def groups_of(conditions, obs_dim, action_dim, disturbance_dim):
+def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
     """Conditions grouped by program structure: ``{group_name: [(condition, LiRAConfig), ...]}``."""
     from lira_jax import lira
 
     groups: dict = {}
     names: dict = {}
     for c in conditions:
-        cfg = lira.preset(c, obs_dim, action_dim, disturbance_dim)
+        cfg = lira.preset(c, obs_dim, action_dim, disturbance_dim, **overrides)
         key = cfg.structure()
         if key not in names:
             names[key] = c if c in ("no_rnf", "no_hrg", "proposal_state") else "main"
@@ -174,7 +184,8 @@ def _backends(settings, args_backend, args_eval_backend):
     return train_b, eval_b
 
 
-def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True):
+def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True,
+        time_limit: Optional[float] = None):
     import jax
     import numpy as np
 
@@ -183,6 +194,7 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     from lira_jax import evaluate, lira, mpc, train
 
     s = Preset(**resolved["settings"])
+    deadline = None if time_limit is None else time.perf_counter() + time_limit
     jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
     out = resolved["out"]
     os.makedirs(out, exist_ok=True)
@@ -198,7 +210,13 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     for task in resolved["tasks"]:
         env = worm.make(task, train_b)
         env_eval = env if eval_b == train_b else worm.make(task, eval_b)
-        groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size)
+        overrides = {}
+        if resolved.get("normalize", True):
+            st = worm.data_statistics(task)
+            overrides = dict(input_shift=tuple(st["obs_mean"]), input_scale=tuple(st["obs_std"]),
+                             output_scale=tuple(st["delta_std"]))
+        groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size,
+                           **overrides)
         task_dir = os.path.join(out, task)
         for gname, members in groups.items():
             gdir = os.path.join(task_dir, gname)
@@ -213,17 +231,25 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
             fp = {"task": task, "group": gname, "labels": labels,
                   "lira": {c: dataclasses.asdict(cfg) for c, cfg in members},
                   "mpc": dataclasses.asdict(mpc_cfg),
-                  # the episode count and checkpoint interval may change on --resume (extend a run)
+                  # the episode count (and with it the buffer size of the smaller presets) and the
+                  # checkpoint interval may change on --resume: a run can be extended
                   "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
-                            if k not in ("episodes", "checkpoint_every")},
+                            if k not in ("episodes", "checkpoint_every", "buffer_capacity")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"]}
             run_key = jax.random.fold_in(jax.random.key(resolved["seed"] + 1), TASKS.index(task))
             t0 = time.perf_counter()
-            state, history = train.run_group(
-                trainer, labels=labels, hypers=lira.stack_hypers(hypers), init_keys=jax.numpy.stack(init_keys),
-                run_key=run_key, run_dir=gdir, config=fp, resume=resume, progress=progress,
-                desc=f"{task}/{gname} ({len(labels)} agents)")
-            wall_train = time.perf_counter() - t0
+            try:
+                state, history = train.run_group(
+                    trainer, labels=labels, hypers=lira.stack_hypers(hypers),
+                    init_keys=jax.numpy.stack(init_keys), run_key=run_key, run_dir=gdir, config=fp,
+                    resume=resume, progress=progress, desc=f"{task}/{gname} ({len(labels)} agents)",
+                    deadline=deadline)
+            finally:  # one line per invocation: the wall time of a run resumed across jobs adds up
+                if os.path.isdir(gdir):
+                    train.append_jsonl(os.path.join(gdir, "invocations.jsonl"), [{
+                        "wall_s": time.perf_counter() - t0, "device": device.device_kind,
+                        "platform": device.platform, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}])
+            wall_train = sum(r["wall_s"] for r in train.read_jsonl(os.path.join(gdir, "invocations.jsonl")))
             timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
                       "agents": len(labels), "collect": collect}
             eval_path = os.path.join(gdir, "eval.json")
@@ -250,15 +276,18 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
 def main(argv=None):
     args = parse_args(argv)
     resolved = resolve(args)
-    from lira_jax.train import RunExistsError
+    from lira_jax.train import RunExistsError, TimeLimitReached
     from lira_jax.checkpoint import ConfigMismatchError
 
     try:
         summary = run(resolved, resume=args.resume, progress=not args.no_progress,
-                      do_eval=not args.no_eval, do_report=not args.no_report)
+                      do_eval=not args.no_eval, do_report=not args.no_report, time_limit=args.time_limit)
     except (RunExistsError, ConfigMismatchError) as e:
         print(f"python -m lira_jax.sweep: error: {e}", file=sys.stderr)
         raise SystemExit(2)
+    except TimeLimitReached as e:
+        print(f"python -m lira_jax.sweep: {e}", file=sys.stderr)
+        raise SystemExit(3)
     print(json.dumps(summary, indent=1))
     for task in resolved["tasks"]:
         path = os.path.join(resolved["out"], task, "summary.md")

@@ -395,8 +395,17 @@ class RunExistsError(RuntimeError):
     """A run directory already holds a checkpoint and --resume was not given."""
 
 
+class TimeLimitReached(Exception):
+    """``run_group`` stopped at its wall-clock deadline after checkpointing; resume to continue."""
+
+    def __init__(self, episode: int):
+        super().__init__(f"time limit reached after episode {episode}; checkpoint saved, rerun with --resume")
+        self.episode = episode
+
+
 def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, run_key, run_dir: str,
-              config: dict, resume: bool = False, progress: bool = True, desc: str = "train"):
+              config: dict, resume: bool = False, progress: bool = True, desc: str = "train",
+              deadline: Optional[float] = None):
     """Train one group for ``trainer.config.episodes`` episodes, writing ``run_dir/metrics.jsonl`` (one line
     per agent and episode) and orbax checkpoints in ``run_dir/checkpoints``; resume from the latest one.
 
@@ -458,8 +467,11 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                 rows.append(row)
             append_jsonl(metrics_path, rows)
             history.extend(rows)
-            if (ep + 1) % cfg.checkpoint_every == 0 or ep + 1 == cfg.episodes:
+            out_of_time = deadline is not None and time.perf_counter() > deadline
+            if (ep + 1) % cfg.checkpoint_every == 0 or ep + 1 == cfg.episodes or out_of_time:
                 ckpt.save(ep + 1, state.agents, state.buffers, run_key, history)
+            if out_of_time and ep + 1 < cfg.episodes:
+                raise TimeLimitReached(ep + 1)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(score=f"{np.mean(stats['score']):.1f}", lam=f"{np.mean(m['lambda']):.2f}",

@@ -93,6 +93,51 @@ def sampling_mpc(env: worm.Env, steps: int, candidates: int, horizon: int, noise
             "speed_m_s": disp / (steps * env.control_dt), "wall_s": wall}
 
 
+def accelmppi_true_model(env: worm.Env, steps: int, candidates: int, seed: int, disturbance: np.ndarray) -> dict:
+    """The paper's planner (lira_jax.mpc.AccelMPPI, paper settings) with the TRUE simulator as its model.
+
+    Candidate returns come from ``mujoco.rollout`` on copies of the current state (zero disturbance
+    assumed in planning) through ``jax.pure_callback``; this is the best a learned model could do.
+    """
+    from mujoco import rollout
+
+    from lira_jax import mpc
+
+    m = env.mj_model
+    fs = env.config.frame_skip
+    planner = mpc.accel_mppi(mpc.AccelMPPIConfig(num_candidates=candidates), env.action_size)
+    horizon = planner.config.horizon
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    scratch = [mujoco.MjData(m) for _ in range(8)]
+    current = [None]
+
+    def returns_np(actions):
+        n = actions.shape[0]
+        ctrl = np.zeros((n, horizon * fs, m.nu))
+        ctrl[:, :, :env.action_size] = np.repeat(np.asarray(actions, np.float64), fs, axis=1)
+        states, _ = rollout.rollout(m, scratch, np.repeat(current[0][None], n, 0), ctrl)
+        q_end, q0 = states[:, -1, 1:1 + m.nq], current[0][None, 1:1 + m.nq]
+        return (env.config.reward_scale * (env.tip_x(q_end) - env.tip_x(q0))).astype(np.float32)
+
+    def returns_fn(actions):
+        return jax.pure_callback(returns_np, jax.ShapeDtypeStruct(actions.shape[:1], jax.numpy.float32), actions)
+
+    solve = jax.jit(lambda state, key: planner.solve(state, returns_fn, key))
+    s = env.reset(jax.random.PRNGKey(seed))
+    ps = planner.init()
+    state = np.empty(mujoco.mj_stateSize(m, spec))
+    t0 = time.perf_counter()
+    for t in range(steps):
+        mujoco.mj_getState(m, s.datas[0], state, spec)
+        current[0] = state.copy()
+        plan, ps, _ = solve(ps, jax.random.PRNGKey(10_000 * seed + t))
+        s = env.step(s, np.asarray(plan[0]), disturbance[t])
+    disp = float(s.metrics["tip_x"] - s.metrics["tip_x0"])
+    return {"steps": steps, "seconds": steps * env.control_dt, "displacement_m": disp,
+            "speed_m_s": disp / (steps * env.control_dt), "wall_s": time.perf_counter() - t0,
+            "head_max_torque": env.head_max_torque}
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default="tail2,tail3,tail4")
@@ -104,6 +149,12 @@ def main(argv=None) -> dict:
     p.add_argument("--mpc-candidates", type=int, default=128)
     p.add_argument("--mpc-horizon", type=int, default=12)
     p.add_argument("--mpc-noise", type=float, default=0.4)
+    p.add_argument("--accelmppi", action="store_true",
+                   help="also run the paper's AccelMPPI with the true simulator as its model")
+    p.add_argument("--accelmppi-steps", type=int, default=100)
+    p.add_argument("--accelmppi-candidates", type=int, default=1024)
+    p.add_argument("--head-torques", default=None,
+                   help="comma-separated head maximum torques for the AccelMPPI run (default: the env's)")
     p.add_argument("--out", default=None, help="write the numbers as JSON here")
     args = p.parse_args(argv)
     tasks = args.tasks.split(",")
@@ -138,6 +189,21 @@ def main(argv=None) -> dict:
             r = sampling_mpc(env, args.mpc_steps, args.mpc_candidates, args.mpc_horizon, args.mpc_noise, 0, d)
             results["mpc"][task] = r
             print(f"| {task} | {r['displacement_m']:.2f} | {r['speed_m_s']:.3f} | {r['wall_s']:.0f} |", flush=True)
+    if args.accelmppi:
+        torques = [None] if args.head_torques is None else [float(x) for x in args.head_torques.split(",")]
+        print(f"\n## AccelMPPI (paper settings, {args.accelmppi_candidates} candidates) with the true simulator "
+              f"as model, nominal disturbance, {args.accelmppi_steps} steps\n")
+        print("| task | head max torque (N·m) | displacement (m) | speed (m/s) | wall (s) |")
+        print("|---|---|---|---|---|")
+        results["accelmppi"] = {}
+        for task in tasks:
+            for tq in torques:
+                env = worm.make(task, "mujoco", **({} if tq is None else {"head_max_torque": tq}))
+                d = disturbance_sequence("nominal", jax.random.PRNGKey(7), args.accelmppi_steps, env.disturbance_size)
+                r = accelmppi_true_model(env, args.accelmppi_steps, args.accelmppi_candidates, 0, d)
+                results["accelmppi"].setdefault(task, []).append(r)
+                print(f"| {task} | {env.head_max_torque:g} | {r['displacement_m']:.2f} | {r['speed_m_s']:.3f} | "
+                      f"{r['wall_s']:.0f} |", flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(results, f, indent=1)

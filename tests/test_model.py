@@ -74,3 +74,19 @@ def test_mean_rollout_return_matches_loop(setup):
             total += float(jnp.sum(r))
         manual.append(total)
     np.testing.assert_allclose(ret, manual, rtol=1e-5, atol=1e-5)
+
+
+def test_fixed_normalization_of_inputs_and_outputs():
+    shift, scale, out = (1.0, -2.0, 0.5), (2.0, 4.0, 0.5), (3.0, 1.0, 2.0, 10.0)
+    wm_n = M.WorldModel(obs_dim=3, reward_dim=1, num_bins=4, input_shift=shift, input_scale=scale,
+                        output_scale=out)
+    wm = M.WorldModel(obs_dim=3, reward_dim=1, num_bins=4, residual=False)
+    s = jax.random.normal(jax.random.key(8), (5, 3))
+    a = jax.random.normal(jax.random.key(9), (5, 2))
+    params = wm.init(jax.random.key(10), s, a, jnp.zeros((5, 2)))
+    loc_n, scale_n = wm_n.apply(params, s, a, method=M.WorldModel.marginal)
+    s_in = (s - jnp.asarray(shift)) / jnp.asarray(scale)
+    loc, sc = wm.apply(params, s_in, a, method=M.WorldModel.marginal)
+    o = jnp.asarray(out)
+    np.testing.assert_allclose(loc_n, loc * o + jnp.concatenate([s, jnp.zeros((5, 1))], -1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(scale_n, (sc - 1e-3) * o + 1e-3, rtol=1e-5, atol=1e-6)

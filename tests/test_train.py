@@ -118,10 +118,15 @@ def test_existing_run_needs_resume_and_config_must_match(reference_run, cache_di
 def test_resume_equals_uninterrupted(reference_run, tmp_path, cache_dir):
     ref_out, _ = reference_run
     out = tmp_path / "resumed"
-    _sweep(out, "--no-eval", "--no-report", episodes=2)  # "interrupted" after 2 episodes
-    # a torn state: the metrics file already has episode 3 of a crashed attempt, the checkpoint not
+    shutil.copytree(ref_out, out)
+    main = os.path.join(out, "tail3", "main")
+    # "interrupted" after episode 2: the last checkpoint is gone, and the metrics file holds episode 3 of
+    # the crashed attempt plus a torn line
+    shutil.rmtree(os.path.join(main, "checkpoints", str(EPISODES)))
     from lira_jax.train import append_jsonl
-    append_jsonl(os.path.join(out, "tail3", "main", "metrics.jsonl"), [{"episode": 3, "bogus": True}])
+    append_jsonl(os.path.join(main, "metrics.jsonl"), [{"episode": 3, "bogus": True}])
+    with open(os.path.join(main, "metrics.jsonl"), "a") as f:
+        f.write('{"episode": 3, "torn')
     _sweep(out, "--resume", "--no-eval", "--no-report")
     assert _rows(out) == _rows(ref_out)
     s1, p1 = _final_params(ref_out)
@@ -130,6 +135,18 @@ def test_resume_equals_uninterrupted(reference_run, tmp_path, cache_dir):
     assert len(p1) == len(p2)
     for a, b in zip(p1, p2):
         np.testing.assert_array_equal(a, b)
+
+
+def test_extend_a_finished_run(reference_run, tmp_path, cache_dir):
+    """--resume with more --episodes continues a finished run (the buffer grows)."""
+    ref_out, _ = reference_run
+    out = tmp_path / "extended"
+    shutil.copytree(ref_out, out)
+    _sweep(out, "--resume", "--no-eval", "--no-report", episodes=EPISODES + 1)
+    rows = _rows(out)
+    assert rows[: 2 * EPISODES] == _rows(ref_out)
+    assert [r["episode"] for r in rows[2 * EPISODES:]] == [EPISODES + 1] * 2
+    assert all(r["train_steps"] == math.ceil(16 * (EPISODES + 1) / 32) for r in rows[2 * EPISODES:])
 
 
 @pytest.mark.slow
@@ -176,3 +193,22 @@ def test_cli_rejects_bad_arguments_before_compiling(capsys):
             sweep.parse_args(bad)
         assert e.value.code == 2
         assert needle in capsys.readouterr().err
+
+
+def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path, cache_dir):
+    """--time-limit stops after the running episode with a checkpoint (exit code 3); --resume finishes it."""
+    from lira_jax import sweep
+
+    ref_out, _ = reference_run
+    out = tmp_path / "limited"
+    argv = SMOKE_ARGS + ["--out", str(out), "--episodes", str(EPISODES), "--no-eval", "--no-report",
+                         "--time-limit", "1e-6"]
+    with pytest.raises(SystemExit) as e:
+        sweep.main(argv)
+    assert e.value.code == 3
+    assert len(_rows(out)) == 2  # one episode of two agents, then the stop
+    assert _final_params(out)[0] == 1
+    _sweep(out, "--resume", "--no-eval", "--no-report")
+    assert _rows(out) == _rows(ref_out)
+    inv = [json.loads(l) for l in open(os.path.join(out, "tail3", "main", "invocations.jsonl"))]
+    assert len(inv) == 2 and all(r["wall_s"] > 0 for r in inv)
