@@ -66,6 +66,7 @@ class WormConfig:
     tail_torque_ratio: float = 0.5
     joint_damping: float = 1.0
     joint_armature: float = 0.05
+
     # -- contact --
     friction: float = 1.0
     # -- timing (paper: 100 Hz physics, each command held 5 steps, 500 control steps) --

@@ -142,8 +142,9 @@ def test_bounds_under_random_bang_bang(native, task):
     s = env.reset_batch(jax.random.PRNGKey(1), 6)
     lay = worm.observation_layout(task)
     # MuJoCo's joint limits are soft constraints (time constant 2 dt): joints slamming into them at
-    # full torque overshoot by up to ~5° for a moment (docs/worm.md); statically they hold 30°
-    limit = math.radians(36.0)
+    # full torque (25 N·m head, 12.5 N·m tail) overshoot to ~44° for a moment (measured: 43.8° over the
+    # three tasks; docs/worm.md); statically they hold 30°
+    limit = math.radians(46.0)
     worst = 0.0
     for _ in range(200):
         a = rng.choice([-1.5, 1.5], (6, 4))  # beyond the range on purpose: clipped to ±1
@@ -157,13 +158,13 @@ def test_bounds_under_random_bang_bang(native, task):
     assert worst > math.radians(25.0)  # bang-bang torques do reach the limits
     heights = s.obs[:, lay["root_height"]]
     assert (heights > 0.0).all() and (heights < 0.6).all()
-    # constant full torque on every joint for 2 s: the joints rest at the limit, within 0.5° (a joint
-    # whose bending the floor blocks may stay inside the range)
+    # constant full torque on every joint for 2 s: the joints rest at the limit, within 1° (the soft
+    # limit yields ~0.5° under 25 N·m; a joint whose bending the floor blocks may stay inside the range)
     s = env.reset_batch(jax.random.PRNGKey(1), 2)
     for _ in range(40):
         s = env.step_batch(s, np.ones((2, 4)), -np.ones((2, env.disturbance_size)))
     q = np.abs(s.obs[:, lay["joint_angle"]])
-    assert q.max() < math.radians(30.5) and np.median(q) > math.radians(29.5), np.degrees(q)
+    assert q.max() < math.radians(31.0) and np.median(q) > math.radians(29.5), np.degrees(q)
 
 
 def test_reward_is_scaled_tip_displacement_and_sign_of_push(native):
@@ -279,12 +280,15 @@ def _enable_x64():
 
 
 def test_backend_agreement_float64():
-    """Identical semantics: in float64 the two backends agree to round-off (measured ~1e-13) for 50
-    control steps; tolerance 1e-9 on qpos."""
+    """Identical semantics: in float64 with a converged constraint solver the two backends agree to
+    round-off (measured ~1e-13) for 50 control steps; tolerance 1e-9 on qpos. (With the default 6 Newton
+    iterations the solvers stop at slightly different points under full-torque contacts: ~2e-7 after one
+    step; the float32 test below covers the default settings.)"""
     key = jax.random.PRNGKey(8)
+    converged = dict(iterations=30, ls_iterations=20, tolerance=1e-12)
     with _enable_x64():
-        envm = worm.make("tail3", "mjx")
-        envn = worm.make("tail3", "mujoco", nthread=1)
+        envm = worm.make("tail3", "mjx", **converged)
+        envn = worm.make("tail3", "mujoco", nthread=1, **converged)
         a, d = _agreement_inputs(envn)
         qm, om, rm, _ = _mjx_rollout(envm, key, a, d)
         qn, on, rn = _native_rollout(envn, key, a, d)
