@@ -60,6 +60,10 @@ class UsageError(ValueError):
     pass
 
 
+class DeviceError(ValueError):
+    """More devices requested than visible."""
+
+
 def parse_args(argv=None):
     from lira_jax.lira import CONDITIONS
 
@@ -82,6 +86,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
+    p.add_argument("--devices", default="all",
+                   help="'all' (default) or N: shard the agents of a group over that many local devices "
+                        "(the largest number that divides the group's agent count is used)")
     p.add_argument("--matmul-precision", default="highest", choices=["default", "high", "highest"],
                    help="jax_default_matmul_precision (default highest: full float32, also on GPUs)")
     p.add_argument("--no-normalize", action="store_true",
@@ -124,6 +131,8 @@ def validate(args) -> None:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
+    if args.devices != "all" and not (args.devices.isdigit() and int(args.devices) >= 1):
+        raise UsageError(f"--devices {args.devices!r}: 'all' or an integer >= 1")
     if args.time_limit is not None and args.time_limit <= 0:
         raise UsageError(f"--time-limit {args.time_limit}: must be > 0 seconds")
     if args.seed < 0:
@@ -157,7 +166,8 @@ def resolve(args) -> dict:
     return {"preset": args.preset, "settings": dataclasses.asdict(pre), "tasks": tasks,
             "conditions": args.conditions, "seed": args.seed, "backend": args.backend,
             "eval_backend": args.eval_backend, "out": args.out,
-            "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize}
+            "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
+            "devices": args.devices}
 
 
 def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
@@ -227,7 +237,13 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                     hypers.append(cfg.hyper())
                     init_keys.append(jax.random.fold_in(jax.random.key(resolved["seed"]), seed))
             agent = agent_lib.make(members[0][1], mpc_cfg)
-            trainer = train.make_trainer(agent, env, tcfg)
+            local = jax.local_devices()
+            want = len(local) if resolved.get("devices", "all") == "all" else int(resolved["devices"])
+            if want > len(local):
+                raise DeviceError(f"--devices {want}: only {len(local)} local devices are visible "
+                                  f"({', '.join(d.device_kind for d in local)})")
+            mesh = train.agent_mesh(len(labels), local[:want]) if want > 1 else None
+            trainer = train.make_trainer(agent, env, tcfg, mesh=mesh)
             fp = {"task": task, "group": gname, "labels": labels,
                   "lira": {c: dataclasses.asdict(cfg) for c, cfg in members},
                   "mpc": dataclasses.asdict(mpc_cfg),
@@ -251,12 +267,13 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                         "platform": device.platform, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}])
             wall_train = sum(r["wall_s"] for r in train.read_jsonl(os.path.join(gdir, "invocations.jsonl")))
             timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
-                      "agents": len(labels), "collect": collect}
+                      "agents": len(labels), "collect": collect,
+                      "devices_used": 1 if mesh is None else int(mesh.devices.size)}
             eval_path = os.path.join(gdir, "eval.json")
             if do_eval and not (resume and os.path.exists(eval_path)):
                 t1 = time.perf_counter()
                 ev_collect = "host" if eval_b == "mujoco" else "jit"
-                evaluator = train.make_evaluator(agent, env_eval, s.episode_length, ev_collect)
+                evaluator = train.make_evaluator(agent, env_eval, s.episode_length, ev_collect, mesh=mesh)
                 dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
                                                    s.episode_length, env.disturbance_size)
                 returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
@@ -282,7 +299,7 @@ def main(argv=None):
     try:
         summary = run(resolved, resume=args.resume, progress=not args.no_progress,
                       do_eval=not args.no_eval, do_report=not args.no_report, time_limit=args.time_limit)
-    except (RunExistsError, ConfigMismatchError) as e:
+    except (RunExistsError, ConfigMismatchError, DeviceError) as e:
         print(f"python -m lira_jax.sweep: error: {e}", file=sys.stderr)
         raise SystemExit(2)
     except TimeLimitReached as e:

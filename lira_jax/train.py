@@ -127,7 +127,8 @@ class Rollout(NamedTuple):
 
 
 def rollout_host(env, step_fn: Callable, carry, key, batch_shape, steps: int,
-                 disturbances: Optional[np.ndarray] = None, progress: Optional[Callable] = None) -> tuple:
+                 disturbances: Optional[np.ndarray] = None, progress: Optional[Callable] = None,
+                 mesh=None) -> tuple:
     """Native-MuJoCo driver: ``step_fn(carry, obs, key, t) -> (carry, action, d)`` is jitted; the env runs
     on the host. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances)."""
     b = int(np.prod(batch_shape))
@@ -139,7 +140,8 @@ def rollout_host(env, step_fn: Callable, carry, key, batch_shape, steps: int,
     obs[0] = env_state.obs
     policy_key = jax.random.fold_in(key, 1)
     for t in range(steps):
-        o = jnp.asarray(obs[t].reshape(tuple(batch_shape) + (env.obs_size,)))
+        o = obs[t].reshape(tuple(batch_shape) + (env.obs_size,))
+        o = shard_agents(o, mesh) if mesh is not None else jnp.asarray(o)
         carry, a, d = step_fn(carry, o, policy_key, t)
         a = np.asarray(a).reshape(b, -1)
         d = np.asarray(d).reshape(b, -1) if disturbances is None else disturbances[:, t]
@@ -184,9 +186,31 @@ class Trainer(NamedTuple):
     learn: Callable  # (state, key) -> (state, metrics {name: [A]})
 
 
-def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
+def agent_mesh(num_agents: int, devices=None):
+    """A 1-D ``jax.sharding.Mesh`` (axis "agents") over the largest number of ``devices`` (default: all
+    local devices) that divides ``num_agents``; every agent's whole state lives on one device."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("agent_mesh: no devices")
+    n = max(k for k in range(1, len(devices) + 1) if num_agents % k == 0)
+    return jax.sharding.Mesh(np.asarray(devices[:n]), ("agents",))
+
+
+def shard_agents(tree, mesh):
+    """Place every leaf of ``tree`` (leading agent axis) on ``mesh``, split along that axis."""
+    if mesh is None:
+        return tree
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("agents"))
+    return jax.device_put(tree, sharding)
+
+
+def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) -> Trainer:
     """Build the collect / learn functions of one group for ``env`` (backend "mujoco" for
-    ``collect="host"``, "mjx" for ``collect="jit"``)."""
+    ``collect="host"``, "mjx" for ``collect="jit"``).
+
+    ``mesh`` (see :func:`agent_mesh`): shard the agent axis over several devices; every jitted function
+    then runs SPMD (each device holds whole agents, so no communication is needed). ``None``: one device.
+    """
     want = "mujoco" if config.collect == "host" else "mjx"
     if env.backend != want:
         raise ValueError(f"make_trainer: collect={config.collect!r} needs an env with backend={want!r}, "
@@ -205,9 +229,11 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
     capacity = config.buffer_capacity
 
     def init(keys, hypers) -> GroupState:
+        keys, hypers = shard_agents((keys, hypers), mesh)
         agents = jax.jit(jax.vmap(agent.init))(keys, hypers)
-        buffers = jax.vmap(lambda _: buffer_lib.init(capacity, example))(jnp.arange(keys.shape[0]))
-        return GroupState(agents=agents, buffers=buffers)
+        buffers = jax.jit(jax.vmap(lambda _: buffer_lib.init(capacity, example)))(
+            shard_agents(jnp.arange(keys.shape[0]), mesh))
+        return shard_agents(GroupState(agents=agents, buffers=buffers), mesh)
 
     def step_fn(carry, obs, key, t):
         params, hyper, planner = carry
@@ -219,8 +245,9 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
 
         def rollout(params, hyper, key, progress):
             a = jax.tree.leaves(hyper)[0].shape[0]
-            carry, ro = rollout_host(env, step_host, (params, hyper, _planner_init(agent, (a,))), key, (a,),
-                                     config.episode_length, progress=progress)
+            planner = shard_agents(_planner_init(agent, (a,)), mesh)
+            carry, ro = rollout_host(env, step_host, (params, hyper, planner), key, (a,),
+                                     config.episode_length, progress=progress, mesh=mesh)
             return carry[2], ro
     else:
         @jax.jit
@@ -264,7 +291,7 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig) -> Trainer:
     def learn(state: GroupState, key):
         a = state.agents.planner.mean.shape[0]
         size = int(jax.device_get(state.buffers.size[0]))
-        perm = permute(jax.random.split(key, a), state.buffers)
+        perm = permute(shard_agents(jax.random.split(key, a), mesh), state.buffers)
         nb = buffer_lib.num_minibatches(size, config.batch_size)
         lira_state = state.agents.lira
         total = {k: np.zeros(a) for k in _metric_keys()}
@@ -305,7 +332,7 @@ def episode_stats(ro: Rollout) -> dict:
 # --------------------------------------------------------------------------------------------------
 # Evaluation episodes (used by lira_jax.evaluate)
 # --------------------------------------------------------------------------------------------------
-def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: str):
+def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: str, mesh=None):
     """``evaluate(params, hyper, disturbances [A, E, T, k], key) -> returns [A, E]`` without exploration.
 
     host: native MuJoCo with a jitted policy per step; jit: one MJX ``lax.scan`` for all A × E episodes.
@@ -322,10 +349,10 @@ def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: st
 
         def evaluate(params, hyper, disturbances, key, progress=None):
             a, e = disturbances.shape[:2]
-            carry = (params, hyper, _planner_init(agent, (a, e)))
+            carry = (params, hyper, shard_agents(_planner_init(agent, (a, e)), mesh))
             flat = np.asarray(disturbances).reshape(a * e, episode_length, -1)
             _, ro = rollout_host(env, step_host, carry, key, (a, e), episode_length, disturbances=flat,
-                                 progress=progress)
+                                 progress=progress, mesh=mesh)
             return np.asarray(ro.reward).sum(0).reshape(a, e)
     else:
         @jax.jit
@@ -337,7 +364,7 @@ def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: st
             return ro.reward.sum(0).reshape(a, e)
 
         def evaluate(params, hyper, disturbances, key, progress=None):
-            return np.asarray(_eval_jit(params, hyper, jnp.asarray(disturbances), key))
+            return np.asarray(_eval_jit(params, hyper, shard_agents(jnp.asarray(disturbances), mesh), key))
 
     return evaluate
 

@@ -378,6 +378,28 @@ def test_server_realtime_streams_and_watchdog_stops():
     assert result["ticks"] >= 5 * 12 and result["episodes"] == 1
 
 
+def test_server_simulated_reboot_then_new_session():
+    """restart_after_steps: the robot forgets its session mid-episode; the host re-handshakes on RESET."""
+    link = _link()
+    addr, stop, th, result = _start_server(mode="lockstep", seed=0, restart_after_steps=5)
+    try:
+        with link.HostLink(addr) as host:
+            host.connect(timeout=5)
+            token = host.session_token
+            obs, steps = host.reset(timeout=5), 0
+            while obs is not None and steps < 20:
+                host.send_cmd((0.0, 0.0, 0.0, 0.0), (0.0, 0.0), answers_seq=obs.seq)
+                obs = host.recv_obs(timeout=3)
+                steps += obs is not None
+            assert obs is None and steps == 5 and not host.episode_active      # lost after step 5
+            obs = host.reset(timeout=5)
+            assert obs is not None and obs.first and obs.step == 0 and host.session_token != token
+    finally:
+        stop.set()
+        th.join(10)
+    assert result["restarts"] == 1 and result["episodes"] == 2
+
+
 def test_cli_serves_lockstep_and_prints_stats():
     _link()
     proc = subprocess.run([sys.executable, "-m", "envs.quadruped_sim", "--port", "0", "--mode", "lockstep",

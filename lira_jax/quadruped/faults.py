@@ -1,0 +1,377 @@
+"""Fault-injection UDP proxy for testing the link (``lira_jax.quadruped.link``) on one machine.
+
+The proxy sits between a :class:`~lira_jax.quadruped.link.HostLink` and a robot (a
+:class:`~lira_jax.quadruped.link.RobotLink`, e.g. ``envs.quadruped_sim``)::
+
+    HostLink  --->  proxy.address  [FaultProxy thread]  proxy.robot_side_address  --->  robot
+              <---                                                                <---
+
+and forwards every datagram in a background thread after applying seeded random faults: loss, delay
+spikes, duplicates, reordering, garbage datagrams (random bytes, truncations, bit flips, oversized, bad
+magic/version/type/length/payload/CRC, NaN payloads — all sent from the proxy's legitimate addresses, so
+they reach the decoders), copies re-framed with a wrong session token, a *foreign sender* (a third socket
+spraying copies of genuine packets, with their real or a wrong token, at both ends from an address neither
+end has configured), and a simulated robot restart (the ``on_restart`` callback, called once, e.g. to make
+the simulated robot call ``RobotLink.restart()`` mid-episode so that its session token changes).
+
+Safety: loopback only. Every socket binds 127.0.0.1, the robot address must be 127.0.0.1, and every send
+is checked to go to 127.0.0.1. The thread stops by itself after ``max_duration_s`` or ``max_packets``.
+Decisions come from ``random.Random(seed)`` in arrival order (the thread timing of a run still varies).
+
+    cfg = FaultConfig(seed=0, loss=0.2, delay_spike_prob=0.05, duplicate_prob=0.05, reorder_prob=0.05,
+                      garbage_prob=0.05, wrong_token_prob=0.03, foreign_prob=0.05)
+    with FaultProxy(robot.address, cfg, on_restart=robot_restart_event.set) as proxy:
+        host = HostLink(proxy.address, bind=("127.0.0.1", 0))
+        ...
+    print(proxy.stats)
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import random
+import selectors
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Dict, Optional, Tuple
+
+from lira_jax.quadruped.link import (CRC_SIZE, HEADER, HEADER_SIZE, MAX_DATAGRAM, PROTOCOL_VERSION, MsgType,
+                                     pack_frame)
+
+LOOPBACK = "127.0.0.1"
+
+#: Kinds of garbage datagrams (and the decode error each is built to provoke).
+GARBAGE_KINDS = ("random", "truncated", "bit_flip", "oversized", "bad_magic", "bad_version", "unknown_type",
+                 "bad_length", "bad_payload", "non_finite", "bad_checksum")
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """Fault probabilities (per forwarded datagram, both directions) and the proxy's bounds."""
+
+    seed: int = 0
+    loss: float = 0.0
+    delay_spike_prob: float = 0.0
+    delay_spike_s: Tuple[float, float] = (0.05, 0.3)
+    duplicate_prob: float = 0.0
+    duplicate_delay_s: Tuple[float, float] = (0.0, 0.02)
+    reorder_prob: float = 0.0  # hold the datagram for reorder_hold_s so that later ones overtake it
+    reorder_hold_s: float = 0.03
+    garbage_prob: float = 0.0  # inject one garbage datagram (GARBAGE_KINDS) towards the same receiver
+    wrong_token_prob: float = 0.0  # inject a copy re-framed with a wrong session token (valid CRC)
+    foreign_prob: float = 0.0  # the foreign socket sends a copy (real or wrong token) to the same receiver
+    restart_after_s: Optional[float] = None  # call on_restart once, this long after start ...
+    restart_after_packets: Optional[int] = None  # ... or after this many host->robot datagrams
+    max_packets: int = 100_000  # datagrams received + injected; the thread stops after that
+    max_duration_s: float = 120.0
+
+    def __post_init__(self):
+        for name in ("loss", "delay_spike_prob", "duplicate_prob", "reorder_prob", "garbage_prob",
+                     "wrong_token_prob", "foreign_prob"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ValueError(f"FaultConfig.{name} must be a probability in [0, 1], got {v!r}")
+        for name in ("delay_spike_s", "duplicate_delay_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)
+                    and 0.0 <= v[0] <= v[1] <= 10.0):
+                raise ValueError(f"FaultConfig.{name} must be a (low, high) tuple with 0 <= low <= high <= 10 s, "
+                                 f"got {v!r}")
+        if not (isinstance(self.reorder_hold_s, (int, float)) and 0.0 < self.reorder_hold_s <= 10.0):
+            raise ValueError(f"FaultConfig.reorder_hold_s must be in (0, 10] s, got {self.reorder_hold_s!r}")
+        if self.restart_after_s is not None and not (isinstance(self.restart_after_s, (int, float))
+                                                     and self.restart_after_s >= 0):
+            raise ValueError(f"FaultConfig.restart_after_s must be None or >= 0, got {self.restart_after_s!r}")
+        if self.restart_after_packets is not None and not (isinstance(self.restart_after_packets, int)
+                                                           and self.restart_after_packets >= 0):
+            raise ValueError(f"FaultConfig.restart_after_packets must be None or an int >= 0, "
+                             f"got {self.restart_after_packets!r}")
+        if not (isinstance(self.max_packets, int) and self.max_packets >= 1):
+            raise ValueError(f"FaultConfig.max_packets must be an int >= 1, got {self.max_packets!r}")
+        if not (isinstance(self.max_duration_s, (int, float)) and 0 < self.max_duration_s <= 3600):
+            raise ValueError(f"FaultConfig.max_duration_s must be in (0, 3600] s, got {self.max_duration_s!r}")
+
+
+_STATS = ("from_host", "from_robot", "forwarded_to_robot", "forwarded_to_host", "dropped", "delayed", "held",
+          "reordered", "duplicated", "garbage", "wrong_token", "foreign", "restarts", "ignored", "foreign_replies",
+          "send_errors") + tuple(f"garbage_{k}" for k in GARBAGE_KINDS)
+
+
+def _require_loopback(addr: Tuple[str, int], what: str) -> Tuple[str, int]:
+    host, port = addr
+    infos = socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)
+    ip = infos[0][4][0] if infos else None
+    if ip != LOOPBACK:
+        raise ValueError(f"FaultProxy works on loopback only: {what} {addr!r} resolves to {ip!r}, not {LOOPBACK}")
+    return ip, int(port)
+
+
+def _loopback_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind((LOOPBACK, 0))
+    s.setblocking(False)
+    return s
+
+
+class FaultProxy:
+    """A lossy, misbehaving UDP path between a host and a robot on 127.0.0.1 (see the module docstring)."""
+
+    def __init__(self, robot_addr: Tuple[str, int], config: Optional[FaultConfig] = None, *,
+                 on_restart: Optional[Callable[[], None]] = None) -> None:
+        self.config = config if config is not None else FaultConfig()
+        self.robot_addr = _require_loopback(robot_addr, "robot address")
+        self._on_restart = on_restart
+        self._rng = random.Random(self.config.seed)
+        self._host_sock = _loopback_socket()  # the host sends here (its "robot address")
+        self._robot_sock = _loopback_socket()  # the robot sees the host at this address
+        self._foreign_sock = _loopback_socket()  # an address nobody configured
+        self._host_addr: Optional[Tuple[str, int]] = None
+        self._stats: Dict[str, int] = {k: 0 for k in _STATS}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+        self._heap: list = []
+        self._tiebreak = 0
+        self._arrivals = {"to_robot": 0, "to_host": 0}
+        self._released = {"to_robot": -1, "to_host": -1}
+        self._restarted = False
+        self.error: Optional[BaseException] = None
+        self.stop_reason: Optional[str] = None
+
+    # ---- public ---------------------------------------------------------------------------------------
+
+    @property
+    def address(self) -> Tuple[str, int]:
+        """Where the host must send (give it to HostLink as the robot address)."""
+        return self._host_sock.getsockname()
+
+    @property
+    def robot_side_address(self) -> Tuple[str, int]:
+        """The address the robot sees the host's packets come from."""
+        return self._robot_sock.getsockname()
+
+    @property
+    def foreign_address(self) -> Tuple[str, int]:
+        return self._foreign_sock.getsockname()
+
+    @property
+    def stats(self) -> Dict[str, int]:
+        """Copy of what the proxy did (counts per fault; ``reordered`` counts datagrams actually overtaken)."""
+        with self._lock:
+            return dict(self._stats)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> "FaultProxy":
+        if self._thread is not None:
+            raise RuntimeError("FaultProxy already started")
+        self._thread = threading.Thread(target=self._run, name="lira-fault-proxy", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread (if running), close the sockets. Idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        for s in (self._host_sock, self._robot_sock, self._foreign_sock):
+            s.close()
+
+    def __enter__(self) -> "FaultProxy":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ---- thread ---------------------------------------------------------------------------------------
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._lock:
+            self._stats[key] += n
+
+    def _run(self) -> None:
+        cfg = self.config
+        sel = selectors.DefaultSelector()
+        try:
+            for s in (self._host_sock, self._robot_sock, self._foreign_sock):
+                sel.register(s, selectors.EVENT_READ)
+            start = time.monotonic()
+            end = start + cfg.max_duration_s
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if now >= end:
+                    self.stop_reason = "max_duration_s"
+                    break
+                if self._total() >= cfg.max_packets:
+                    self.stop_reason = "max_packets"
+                    break
+                if not self._restarted and self._on_restart is not None and (
+                        (cfg.restart_after_s is not None and now - start >= cfg.restart_after_s)
+                        or (cfg.restart_after_packets is not None
+                            and self._stats["from_host"] >= cfg.restart_after_packets)):
+                    self._restarted = True
+                    self._count("restarts")
+                    self._on_restart()
+                while self._heap and self._heap[0][0] <= now:
+                    self._release(heapq.heappop(self._heap))
+                wait = 0.01 if not self._heap else min(0.01, max(0.0, self._heap[0][0] - now))
+                for key, _ in sel.select(wait):
+                    self._drain(key.fileobj)
+            else:
+                self.stop_reason = "stopped"
+        except BaseException as err:  # reported through .error; the test asserts it is None
+            self.error = err
+        finally:
+            sel.close()
+
+    def _total(self) -> int:
+        s = self._stats
+        return s["from_host"] + s["from_robot"] + s["garbage"] + s["wrong_token"] + s["foreign"] + s["duplicated"]
+
+    def _drain(self, sock: socket.socket) -> None:
+        for _ in range(256):
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+            if sock is self._host_sock:
+                if addr[0] != LOOPBACK:
+                    self._count("ignored")
+                    continue
+                self._host_addr = addr
+                self._count("from_host")
+                self._route(data, "to_robot")
+            elif sock is self._robot_sock:
+                if addr != self.robot_addr:
+                    self._count("ignored")
+                    continue
+                self._count("from_robot")
+                self._route(data, "to_host")
+            else:
+                self._count("foreign_replies")  # e.g. the robot's BYE(UNKNOWN_SESSION) to the foreign sender
+
+    def _schedule(self, due: float, sock: socket.socket, data: bytes, direction: str, index: Optional[int]) -> None:
+        self._tiebreak += 1
+        heapq.heappush(self._heap, (due, self._tiebreak, sock, data, direction, index))
+
+    def _release(self, item) -> None:
+        _, _, sock, data, direction, index = item
+        dest = self.robot_addr if direction == "to_robot" else self._host_addr
+        if dest is None:
+            return
+        if dest[0] != LOOPBACK:  # never reached (addresses are checked on entry); a hard guard all the same
+            raise RuntimeError(f"FaultProxy refuses to send to non-loopback {dest!r}")
+        try:
+            sock.sendto(data, dest)
+        except OSError:
+            self._count("send_errors")
+            return
+        if index is not None:  # a genuine datagram (not a copy or an injection)
+            self._count("forwarded_" + direction)
+            if index < self._released[direction]:
+                self._count("reordered")
+            else:
+                self._released[direction] = index
+        # the time spent is bounded by max_packets: every injection counts towards it
+
+    def _route(self, data: bytes, direction: str) -> None:
+        cfg, r = self.config, self._rng
+        now = time.monotonic()
+        out = self._robot_sock if direction == "to_robot" else self._host_sock
+        index = self._arrivals[direction]
+        self._arrivals[direction] += 1
+        if r.random() < cfg.garbage_prob:
+            kind = r.choice(GARBAGE_KINDS)
+            self._schedule(now, out, self._garbage(data, kind), direction, None)
+            self._count("garbage")
+            self._count("garbage_" + kind)
+        if r.random() < cfg.wrong_token_prob:
+            self._schedule(now, out, self._retoken(data), direction, None)
+            self._count("wrong_token")
+        if r.random() < cfg.foreign_prob:
+            copy = data if r.random() < 0.5 else self._retoken(data)
+            self._schedule(now, self._foreign_sock, copy, direction, None)
+            self._count("foreign")
+        if r.random() < cfg.loss:
+            self._count("dropped")
+            return
+        delay = 0.0
+        if r.random() < cfg.delay_spike_prob:
+            delay = r.uniform(*cfg.delay_spike_s)
+            self._count("delayed")
+        elif r.random() < cfg.reorder_prob:
+            delay = cfg.reorder_hold_s
+            self._count("held")
+        self._schedule(now + delay, out, data, direction, index)
+        if r.random() < cfg.duplicate_prob:
+            self._schedule(now + delay + r.uniform(*cfg.duplicate_delay_s), out, data, direction, None)
+            self._count("duplicated")
+
+    # ---- packet surgery -------------------------------------------------------------------------------
+
+    @staticmethod
+    def _parse(data: bytes):
+        if len(data) < HEADER_SIZE + CRC_SIZE:
+            return None
+        magic, version, mtype, flags, token, seq, ts, plen = HEADER.unpack_from(data)
+        return dict(msg_type=mtype, flags=flags, token=token, seq=seq, timestamp=ts, version=version,
+                    payload=data[HEADER_SIZE:len(data) - CRC_SIZE])
+
+    def _retoken(self, data: bytes) -> bytes:
+        h = self._parse(data)
+        if h is None:
+            return data
+        token = h["token"]
+        while token in (0, h["token"]):
+            token = self._rng.getrandbits(64)
+        payload = h.pop("payload")
+        h["token"] = token  # (on a HELLO, which carries none, this makes a malformed HELLO)
+        return pack_frame(h.pop("msg_type"), payload, **h)
+
+    def _garbage(self, data: bytes, kind: str) -> bytes:
+        r = self._rng
+        h = self._parse(data)
+        if kind == "random" or h is None:
+            return r.randbytes(r.randrange(0, 700))
+        if kind == "truncated":
+            return data[: r.randrange(0, len(data))]
+        if kind == "bit_flip":
+            b = bytearray(data)
+            i = r.randrange(len(b) * 8)
+            b[i // 8] ^= 1 << (i % 8)
+            return bytes(b)
+        if kind == "oversized":
+            return data + r.randbytes(MAX_DATAGRAM + 1 - len(data) + r.randrange(0, 1000))
+        if kind == "bad_magic":
+            return b"LIRB" + data[4:]
+        if kind == "bad_checksum":
+            b = bytearray(data)
+            b[-1 - r.randrange(CRC_SIZE)] ^= 1 + r.randrange(255)
+            return bytes(b)
+        payload = h.pop("payload")
+        mtype = h.pop("msg_type")
+        if kind == "bad_version":
+            h["version"] = PROTOCOL_VERSION + 1 + r.randrange(250)
+        elif kind == "unknown_type":
+            mtype = r.choice((0, 8, 99, 255))
+        elif kind == "bad_length":
+            frame = bytearray(pack_frame(mtype, payload, **h))
+            frame[HEADER_SIZE - 2:HEADER_SIZE] = (len(payload) + 1 + r.randrange(100)).to_bytes(2, "little")
+            return bytes(frame)  # the header's length disagrees with the datagram's
+        elif kind == "bad_payload":
+            payload = payload[:-1] if payload else b"\x00"
+        elif kind == "non_finite":
+            if mtype in (MsgType.OBS, MsgType.CMD) and len(payload) >= 4:
+                payload = payload[:-4] + (b"\x00\x00\xc0\x7f" if r.random() < 0.5 else b"\x00\x00\x80\x7f")
+            else:
+                h["timestamp"] = math.nan
+        return pack_frame(mtype, payload, **h)
+
+
+__all__ = ["LOOPBACK", "GARBAGE_KINDS", "FaultConfig", "FaultProxy"]
