@@ -767,6 +767,19 @@ def test_robot_link_filters_and_counts():
         h2.close()
 
 
+def test_robot_allowlist_refuses_other_hosts():
+    robot = L.RobotLink(LO, allowed_hosts=("127.0.0.2",))
+    h = RawHost()
+    try:
+        h.send(robot, L.encode_hello(seq=1, timestamp=time.monotonic(), nonce=5))
+        h.send(robot, L.encode_reset(token=7, seq=2, timestamp=time.monotonic(), episode=1))
+        assert robot.poll(0.05) is None and not robot.session_active
+        assert robot.counters["foreign_sender"] == 2 and robot.counters["sent"] == 0  # not even a BYE reply
+    finally:
+        robot.close()
+        h.close()
+
+
 def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="obs_timeout_s"):
         L.HostLinkConfig(obs_timeout_s=0)
