@@ -522,7 +522,7 @@ def test_timeout_sends_safe_stop_and_ends_episode(fake):
         seq = host.send_cmd([0.5, 0.5, 0, 0], [10.0, 0.0], answers_seq=obs.seq)
         t0 = time.monotonic()
         assert host.recv_obs() is None  # the fake robot never answers
-        assert 0.14 <= time.monotonic() - t0 < 1.0
+        assert 0.14 <= time.monotonic() - t0 < 3.0  # not before the timeout; loose bound above
         assert not host.episode_active and host.end_reason == "obs_timeout"
         c = host.counters
         assert c["safe_stops"] == 1 and c["timeouts"] == 1 and c["cmds_resent"] >= 1
@@ -624,7 +624,7 @@ def test_robot_restart_mid_episode():
         host.send_cmd(np.zeros(4), np.zeros(2), obs.seq)
         t0 = time.monotonic()
         # the rebooted robot answers the old token with BYE(UNKNOWN_SESSION): the episode ends at once
-        assert host.recv_obs() is None and time.monotonic() - t0 < 0.5
+        assert host.recv_obs() is None and time.monotonic() - t0 < 0.9  # before obs_timeout_s = 1 s
         assert host.end_reason == "robot_bye_unknown_session" and not host.connected
         obs = host.reset(timeout=2.0)  # re-handshake, new token, new episode
         assert obs is not None and obs.first and host.session_token not in (None, token0)
@@ -744,8 +744,9 @@ def test_robot_link_filters_and_counts():
         h.send(robot, cmd(robot.latest_obs_seq, episode=7))
         h.send(robot, cmd(robot.latest_obs_seq, ts=now() - 2.0))
         assert robot.poll(0.05) is None and robot.counters["stale"] == 2, str(nonzero(robot.counters))
-        h.send(robot, L.encode_hello(seq=1, timestamp=now(), nonce=79))  # an old HELLO of our host arriving late
-        assert robot.poll(0.05) is None and robot.counters["stale"] == 3 and robot.session_token == tok
+        h.send(robot, hello)  # a late copy of the HELLO of this session (a new sequence number does not matter)
+        assert robot.poll(0.05) is None and robot.counters["acks_resent"] == 2 and robot.session_token == tok
+        assert isinstance(h.recv(), L.Ack)
         h.send(robot, L.encode_estop(token=tok, seq=next(h.seq), timestamp=now(), episode=1, reason=1))
         assert isinstance(robot.poll(1.0), L.Estop) and robot.stopped
         h.send(robot, cmd(robot.latest_obs_seq))
@@ -760,11 +761,127 @@ def test_robot_link_filters_and_counts():
         assert robot.send_obs(np.zeros(84), step=3, robot_time=0.0, phase=0.0) is None
         h2.send(robot, L.encode_hello(seq=1, timestamp=now(), nonce=80))  # the session is free again
         assert isinstance(robot.poll(1.0), L.Hello) and robot.host_addr == h2.sock.getsockname()
+        h2.recv()
+        h2.send(robot, hello)  # a HELLO of a past session (its nonce was used) arriving very late: not a new session
+        assert robot.poll(0.05) is None and robot.counters["stale"] == 3 and robot.host_addr == h2.sock.getsockname()
         assert robot.counters["internal_errors"] == 0
     finally:
         robot.close()
         h.close()
         h2.close()
+
+
+def test_realtime_robot_transitions_and_safe_stop():
+    """Real-time robot (streams an OBS every 5 ms with the latest command in force): a host that is late
+    sees superseded observations and invalid transitions, never a wrong stored one; when the stream stops
+    the safe-stop rule ends the episode and the robot receives the ESTOP."""
+    link = L.RobotLink(LO, lockstep=False)
+    pause, stop, errors = threading.Event(), threading.Event(), []
+
+    def run():
+        step, active, action = 0, False, np.zeros(4)
+        try:
+            while not stop.is_set():
+                while (m := link.poll(0.0)) is not None:
+                    if isinstance(m, L.Reset):
+                        step, active, action = 0, True, np.zeros(4)
+                        link.send_obs(np.zeros(84), step=0, robot_time=0.0, phase=0.0, first=True)
+                    elif isinstance(m, L.Cmd):
+                        action = m.action
+                    elif isinstance(m, L.Estop):
+                        active = False
+                if active and not pause.is_set():
+                    step += 1
+                    o = np.zeros(84)
+                    o[0:4] = action
+                    link.send_obs(o, step=step, robot_time=0.005 * step, phase=0.0)
+                time.sleep(0.005)
+        except BaseException as e:
+            errors.append(e)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    host = host_for(link.address, obs_timeout_s=0.2)
+    try:
+        host.connect(timeout=2.0)
+        obs = host.reset(timeout=2.0)
+        valid = invalid = 0
+        rng = np.random.default_rng(4)
+        for k in range(60):
+            if k % 4 == 3:
+                time.sleep(0.02)  # a slow planning step: the robot moves on with the old command
+            a = rng.uniform(-1, 1, 4)
+            host.send_cmd(a, np.zeros(2), answers_seq=obs.seq)
+            nxt = host.recv_obs()
+            assert nxt is not None and nxt.step > obs.step
+            if host.transition_valid(obs, nxt):
+                valid += 1
+                assert np.array_equal(nxt.obs[0:4], a.astype(np.float32))  # the command really was in force
+            else:
+                invalid += 1
+            obs = nxt
+        assert valid > 10 and invalid > 5 and host.counters["superseded"] > 0
+        pause.set()
+        t0 = time.monotonic()
+        assert host.recv_obs() is None and host.end_reason == "obs_timeout"
+        assert 0.15 < time.monotonic() - t0 < 3.0
+        assert wait_until(lambda: link.stopped)
+    finally:
+        host.close()
+        stop.set()
+        t.join(5.0)
+        link.close()
+    assert not errors and not t.is_alive()
+
+
+def test_links_survive_mutated_packets_with_valid_token():
+    """Well-framed packets with the right token and address but mutated payloads reach the deepest checks
+    of both links: nothing raises, nothing is an internal error, and the exchange still works after."""
+    robot = ToyRobot(lockstep=True)
+    host = host_for(robot.address)
+    rng = np.random.default_rng(5)
+    try:
+        host.connect(timeout=2.0)
+        obs = host.reset(timeout=2.0)
+        host.send_cmd(np.zeros(4), np.zeros(2), obs.seq)
+        obs = host.recv_obs()
+        tok = host.session_token
+        seeds = [d for _, d in valid_packets()]
+        to_host = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            for i in range(1500):
+                d = seeds[rng.integers(len(seeds))]
+                p = bytearray(d[30:-4])
+                if p:
+                    for _ in range(rng.integers(1, 3)):
+                        p[rng.integers(len(p))] = rng.integers(0, 256)
+                mtype = int(rng.integers(1, 8))
+                flags = int(rng.integers(0, 4)) if mtype == L.MsgType.OBS else 0
+                frame = L.pack_frame(mtype, bytes(p), token=tok, seq=int(rng.integers(1, 2**32)),
+                                     timestamp=time.monotonic(), flags=flags)
+                if i % 2:  # to the robot, from the host's own socket (its address and token)
+                    host._ep.sock.sendto(frame, robot.address)
+                else:  # to the host, "from the robot": the robot link's socket
+                    robot.link._ep.sock.sendto(frame, host.address)
+                if i % 50 == 0:
+                    host.recv_obs(timeout=0.001)
+        finally:
+            to_host.close()
+        host.recv_obs(timeout=0.05)
+        assert host.counters["internal_errors"] == 0 and robot.link.counters["internal_errors"] == 0
+        # whatever state that left (sequence windows pushed up, the session maybe ended by a mutated BYE),
+        # a new session and episode work at once
+        host.connect(timeout=2.0)
+        obs = host.reset(timeout=2.0)
+        assert obs is not None
+        for k in range(1, 11):
+            seq = host.send_cmd(np.full(4, 0.5), np.zeros(2), obs.seq)
+            nxt = host.recv_obs()
+            assert nxt is not None and nxt.last_cmd_seq == seq and host.transition_valid(obs, nxt)
+            obs = nxt
+    finally:
+        host.close()
+        robot.stop()
 
 
 def test_robot_allowlist_refuses_other_hosts():

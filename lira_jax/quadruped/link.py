@@ -1279,6 +1279,7 @@ class RobotLink:
         self._latest: Optional[_LatestObs] = None
         self._last_cmd_seq = 0
         self._last_unknown_reply = -math.inf
+        self._old_nonces: deque = deque(maxlen=64)  # nonces of past sessions: their late HELLOs are stale
 
     # ---- properties -----------------------------------------------------------------------------------
 
@@ -1335,6 +1336,7 @@ class RobotLink:
         left: safe stop). Returns None on timeout. Other packets are handled or dropped and counted."""
         self._require_open()
         deadline = self._clock() + max(0.0, float(timeout))
+        drained = 0
         while True:
             got = False
             for data, addr, now in self._ep.recv_ready(1):
@@ -1347,10 +1349,15 @@ class RobotLink:
                 if msg is not None:
                     return msg
             now = self._clock()
+            if got:
+                # keep reading what is already waiting (poll(0) drains); a flood ends at the deadline
+                drained += 1
+                if drained < self.config.max_drain or now < deadline:
+                    continue
+                return None
             if now >= deadline:
                 return None
-            if not got:
-                self._ep.wait(deadline - now)
+            self._ep.wait(deadline - now)
 
     def send_obs(self, obs, *, step: int, robot_time: float, phase: float, first: bool = False,
                  terminated: bool = False, last_cmd_seq: Optional[int] = None) -> Optional[int]:
@@ -1569,8 +1576,8 @@ class RobotLink:
         if live and addr != self._host:
             c["hello_refused"] += 1  # someone else while our host is alive: never hijack a live session
             return None
-        if live and self._host_seq.highest is not None and msg.seq <= self._host_seq.highest:
-            c["stale"] += 1  # a delayed HELLO of an earlier handshake of our host: not a new request
+        if msg.nonce in self._old_nonces:
+            c["stale"] += 1  # a delayed copy of a HELLO whose handshake is over: not a new request
             return None
         c["accepted"] += 1
         c["sessions"] += 1
@@ -1580,6 +1587,7 @@ class RobotLink:
         while token == old:
             token = _new_random64()
         self._host, self._token, self._nonce = addr, token, msg.nonce
+        self._old_nonces.append(msg.nonce)
         self._host_seq = _SeqWindow()
         self._host_seq.check(msg.seq)
         self._age = _AgeEstimator()
