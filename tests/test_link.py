@@ -701,12 +701,14 @@ def test_robot_link_filters_and_counts():
         assert robot.poll(0.05) is None and robot.counters["hello_refused"] == 1 and robot.session_token == tok
         h.send(robot, L.encode_reset(token=tok, seq=next(h.seq), timestamp=now(), episode=1))
         assert isinstance(robot.poll(1.0), L.Reset) and robot.episode == 1
-        first_seq = robot.send_obs(np.zeros(84), step=0, robot_time=0.0, phase=0.0, first=True)
+        buf = np.zeros(84)
+        first_seq = robot.send_obs(buf, step=0, robot_time=0.0, phase=0.0, first=True)
+        buf[:] = 7.0  # the robot reuses its buffer: a later resend must still carry what was observed
         assert h.recv().first
         h.send(robot, L.encode_reset(token=tok, seq=next(h.seq), timestamp=now(), episode=1))  # retransmitted RESET
         assert robot.poll(0.05) is None and robot.counters["duplicate_reset"] == 1
         resent = h.recv()
-        assert resent.first and resent.step == 0 and resent.seq > first_seq  # the first OBS again
+        assert resent.first and resent.step == 0 and resent.seq > first_seq and np.all(resent.obs == 0)
 
         def cmd(answers, seq=None, token=tok, episode=1, force=(0.0, 0.0), ts=None):
             return L.encode_cmd(token=token, seq=next(h.seq) if seq is None else seq,

@@ -676,7 +676,7 @@ def _count_decode_error(c: Dict[str, int], err: DecodeError) -> None:
 
 @dataclass(frozen=True)
 class HostLinkConfig:
-    """Timing and filtering of :class:`HostLink` (docs/link_protocol.md §5, §6). Times in seconds."""
+    """Timing and filtering of :class:`HostLink` (docs/link_protocol.md §5, §7). Times in seconds."""
 
     obs_dim: int = OBS_DIM  # dimensions the host expects; an ACK with others raises IncompatibleRobot
     action_dim: int = ACTION_DIM
@@ -1180,7 +1180,7 @@ class HostLink:
 
 @dataclass(frozen=True)
 class RobotLinkConfig:
-    """Behaviour of :class:`RobotLink` (docs/link_protocol.md §7). Times in seconds."""
+    """Behaviour of :class:`RobotLink` (docs/link_protocol.md §5, §7). Times in seconds."""
 
     obs_dim: int = OBS_DIM  # announced in the ACK
     action_dim: int = ACTION_DIM
@@ -1188,7 +1188,7 @@ class RobotLinkConfig:
     control_period_s: float = CONTROL_PERIOD_S
     max_force_N: float = FORCE_LIMIT_N  # announced; incoming forces are clipped to it
     # lock-step: a CMD answering an older OBS than the latest is a retransmission -> resend the latest OBS
-    # instead of returning it, and at most one CMD per OBS step is returned (docs §7.3)
+    # instead of returning it, and at most one CMD per OBS step is returned (docs §5.7)
     lockstep: bool = False
     session_timeout_s: float = 2.0  # a HELLO from another address is refused while the host spoke this recently
     max_age_s: Optional[float] = 0.25  # drop a CMD older than this beyond the best delay seen (None: off)
@@ -1239,7 +1239,7 @@ class _LatestObs:
 
 
 class RobotLink:
-    """Robot side of the link (docs/link_protocol.md §7): the server ``envs.quadruped_sim`` runs, and the
+    """Robot side of the link (docs/link_protocol.md §5, §8): the server ``envs.quadruped_sim`` runs, and the
     reference for a real robot's implementation. Lock-step robot::
 
         robot = RobotLink(("0.0.0.0", DEFAULT_ROBOT_PORT), lockstep=True)
@@ -1365,7 +1365,7 @@ class RobotLink:
         ``obs_no_episode``) without a session/episode. ``last_cmd_seq`` defaults to the last CMD returned
         by poll in this episode (the one applied). Raises ValueError on a wrong size or a non-finite value."""
         self._require_open()
-        arr = np.asarray(obs, dtype=np.float64).reshape(-1)
+        arr = np.array(obs, dtype=np.float64).reshape(-1)  # a copy: a resend must not see later edits
         if arr.size != self.config.obs_dim:
             raise ValueError(f"send_obs expects {self.config.obs_dim} values, got {arr.size}")
         if self._token is None or self._episode is None:
