@@ -402,11 +402,16 @@ def append_jsonl(path: str, rows: Sequence[dict]) -> None:
 
 
 def read_jsonl(path: str) -> list[dict]:
-    """Rows of a JSONL file; a torn last line (if any) is ignored."""
+    """Rows of a JSONL file (or of ``path + ".gz"`` when only that exists); a torn last line is ignored."""
+    import gzip
+
     rows = []
+    opener = open
     if not os.path.exists(path):
-        return rows
-    with open(path) as f:
+        if not os.path.exists(path + ".gz"):
+            return rows
+        path, opener = path + ".gz", gzip.open
+    with opener(path, "rt") as f:
         for line in f:
             try:
                 rows.append(json.loads(line))
