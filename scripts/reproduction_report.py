@@ -1,0 +1,206 @@
+"""Regenerate results/REPRODUCTION.md: the paper's worm results against ours, claim by claim (issue 6).
+
+Reads task directories of sweeps (each ``<dir>/<group>/metrics.jsonl[.gz]`` + ``eval.json``), e.g. the
+committed ``results/tail3_paper80``, and writes the side-by-side tables, every qualitative claim of the
+paper with our evidence and a verdict computed by the explicit rule printed next to it, and the compute
+cost. Claims whose runs are missing say "not run". The investigation notes in
+``docs/reproduction_notes.md`` are appended verbatim.
+
+    python scripts/reproduction_report.py [--runs results/tail3_paper80 ...] [--out results/REPRODUCTION.md]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+PAPER_PERF = {  # Table "performance" (eq:metric, robust mean ± 95 % CI over 12 models)
+    "nominal": {"tail2": (-1044, 349), "tail3": (-768, 265), "tail4": (-556, 167)},
+    "full": {"tail2": (-994, 391), "tail3": (-759, 327), "tail4": (-394, 197)},
+    "proposal": {"tail2": (-689, 276), "tail3": (-553, 232), "tail4": (-360, 117)},
+}
+PAPER_LAMBDA = {"tail2": (0.474, 0.279), "tail3": (0.630, 0.282), "tail4": (0.694, 0.274)}
+RHO = 1.5
+
+
+def load_runs(dirs):
+    from lira_jax import report
+
+    runs = {}
+    for d in dirs:
+        rows, evals = report.load(d)
+        if not rows:
+            continue
+        task = rows[0]["task"]
+        runs[task] = dict(dir=d, rows=rows, evals=evals, summary=report.eval_summary(evals),
+                          lam=report.lambda_table(rows), curves=report.curves(rows))
+    return runs
+
+
+def _fmt(m, h, digits=0):
+    return f"{m:.{digits}f} ± {h:.{digits}f}"
+
+
+def claims(runs):
+    """[(claim, evidence, verdict, rule)]"""
+    out = []
+    t3 = runs.get("tail3")
+
+    def stats(task, cond, dist):
+        s = runs[task]["summary"]["stats"].get(cond, {}).get(dist)
+        return (np.nan, np.nan) if s is None else s
+
+    # 1. Nominal degrades as the disturbance grows
+    if t3 and "nominal" in t3["summary"]["stats"]:
+        v = [stats("tail3", "nominal", d)[0] for d in ("nominal", "brownian3", "brownian6")]
+        drop = 1 - v[2] / v[0] if v[0] > 0 else np.nan
+        verdict = "holds" if v[0] > v[1] > v[2] and drop > 0.2 else ("partly" if v[0] > v[2] else "does not hold")
+        out.append(("Nominal degrades as the disturbance grows",
+                    f"Tail3 Nominal test returns (robust mean over models): nominal {v[0]:.0f}, k=3 {v[1]:.0f}, "
+                    f"k=6 {v[2]:.0f} ({100 * drop:.0f} % lost at k=6)", verdict,
+                    "holds if strictly decreasing with > 20 % lost at k=6"))
+    # 2. Full keeps its performance but is conservative under the nominal noise
+    if t3 and "full" in t3["summary"]["stats"]:
+        f = [stats("tail3", "full", d)[0] for d in ("nominal", "brownian3", "brownian6")]
+        others = [stats("tail3", c, "nominal")[0] for c in ("nominal", "proposal") if c in t3["summary"]["stats"]]
+        keeps = abs(f[2] - f[0]) <= 0.2 * max(abs(f[0]), 1e-9) or abs(f[2] - f[0]) < 10
+        conservative = all(f[0] < o for o in others)
+        useful = f[0] > 0.25 * max(others) if others else False
+        verdict = "holds" if keeps and conservative and useful else ("partly" if conservative else "does not hold")
+        out.append(("Full keeps its performance but is conservative under the nominal noise",
+                    f"Tail3 Full: nominal {f[0]:.0f}, k=3 {f[1]:.0f}, k=6 {f[2]:.0f}; the other conditions' "
+                    f"nominal scores {', '.join(f'{o:.0f}' for o in others)}. Full barely moves the worm "
+                    f"(its training scores stay near 0 for all 80 episodes)", verdict,
+                    "holds if Full's k=6 score is within 20 % of its nominal one, below the others' nominal "
+                    "scores, and still more than a quarter of the best (a working but conservative policy); "
+                    "'partly' if only conservative"))
+    # 3. Proposal has the best metric on all three tasks with the smallest spread
+    best = []
+    for task in ("tail2", "tail3", "tail4"):
+        r = runs.get(task)
+        if not r or "metric_stats" not in r["summary"]:
+            continue
+        ms = r["summary"]["metric_stats"]
+        if "proposal" not in ms:
+            continue
+        top = max(ms, key=lambda c: ms[c][0])
+        tight = min(ms, key=lambda c: ms[c][1])
+        best.append((task, top, tight, {c: ms[c] for c in ms}))
+    if best:
+        ev = "; ".join(f"{t}: best mean {top}, smallest CI {tight} ("
+                       + ", ".join(f"{c} {_fmt(*v)}" for c, v in m.items()) + ")" for t, top, tight, m in best)
+        n_tasks = len(best)
+        ok = all(top == "proposal" and tight == "proposal" for _, top, tight, _ in best)
+        verdict = ("holds" if ok and n_tasks == 3 else "partly" if any(top == "proposal" for _, top, _, _ in best)
+                   else "does not hold") + ("" if n_tasks == 3 else f" (only {n_tasks} of 3 tasks run)")
+        out.append(("Proposal has the best eq:metric on all three tasks, with the smallest spread", ev, verdict,
+                    "holds if Proposal has the highest mean and the smallest half-width on every task"))
+    # 4. The proposal's gap settles near ρ
+    if t3 and "proposal" in t3["curves"]:
+        x, m, _ = t3["curves"]["proposal"]["gap"]
+        k = max(1, len(m) // 10)
+        g = float(np.mean(m[-k:]))
+        verdict = "holds" if abs(g - RHO) <= 0.5 * RHO else ("partly" if abs(g - RHO) <= RHO else "does not hold")
+        out.append(("Proposal's light-robust gap settles near ρ = 1.5",
+                    f"Tail3 Proposal: mean gap over the last {k} episodes {g:.2f} (seed mean); λ = "
+                    f"{t3['lam']['proposal']['mean']:.3f}", verdict, "holds if within ±50 % of ρ, partly within ±100 %"))
+    # 5. λ smaller for fewer tail joints
+    lam = {t: runs[t]["lam"]["proposal"]["mean"] for t in ("tail2", "tail3", "tail4")
+           if t in runs and "proposal" in runs[t]["lam"]}
+    if len(lam) == 3:
+        verdict = "holds" if lam["tail2"] < lam["tail3"] < lam["tail4"] else "does not hold"
+        ev = ", ".join(f"{t} {v:.3f}" for t, v in lam.items())
+    else:
+        verdict, ev = "not run", f"needs Tail2, Tail3, Tail4 Proposal runs; have {sorted(lam) or 'none'}"
+    out.append(("λ is smaller for fewer tail joints (Tail2 < Tail3 < Tail4)", ev, verdict, "strict order of the final λ"))
+    # 6. Early-learning curriculum: λ first rises then falls
+    if t3 and "proposal" in t3["curves"]:
+        x, m, _ = t3["curves"]["proposal"]["lambda"]
+        peak = int(np.argmax(m))
+        fall = float(m[peak] - m[-1])
+        verdict = "holds" if 0 < peak < len(m) - 1 and fall > 0.1 else "does not hold"
+        out.append(("Early-learning curriculum: λ first rises, then falls",
+                    f"Tail3 Proposal seed-mean λ: {m[0]:.2f} at episode 1, peak {m[peak]:.2f} at episode {x[peak]}, "
+                    f"{m[-1]:.2f} at episode {x[-1]}", verdict, "holds if the peak is interior and λ then falls by > 0.1"))
+    for name, cond in (("-LiRA (no_lira) is the most conservative", "no_lira"),
+                       ("-RNF violates the constraint even with λ → 1", "no_rnf"),
+                       ("-HRG fails to move the adversary's scale back toward the prior", "no_hrg"),
+                       ("-MMB drifts to λ → 1 and is less robust at the strongest disturbance", "no_mmb")):
+        have = t3 and cond in t3["curves"]
+        out.append((name, "Tail3 run present" if have else f"no Tail3 `{cond}` run", "not run" if not have else "see notes",
+                    "needs the ablation run"))
+    return out
+
+
+def write(runs, out_path, notes_path):
+    lines = ["# Reproduction of the paper's worm results", "",
+             "Regenerated by `python scripts/reproduction_report.py` from the run directories listed below. "
+             "Our numbers use the paper's metric and statistic (per model: IQM of 30 test returns; per "
+             "condition: drop best/worst and 1.5-IQR outliers, mean ± 95 % CI; eq:metric). Scores are not "
+             "comparable in absolute terms: the worm's torques, friction and body are our choices "
+             "(docs/deviations.md), so only the orderings and the qualitative behaviour carry over.", ""]
+    lines += ["Runs: " + ", ".join(f"`{r['dir']}` ({t})" for t, r in runs.items()), ""]
+    lines += ["## Table \"performance\" (eq:metric)", "", "| condition | " + " | ".join(
+        f"{t} paper | {t} ours" for t in ("tail2", "tail3", "tail4")) + " |", "|---|" + "---|---|" * 3]
+    for c in ("nominal", "full", "proposal"):
+        cells = []
+        for t in ("tail2", "tail3", "tail4"):
+            p = PAPER_PERF[c][t]
+            cells.append(_fmt(*p))
+            r = runs.get(t)
+            ms = r["summary"].get("metric_stats", {}).get(c) if r else None
+            cells.append(_fmt(*ms) if ms else "not run")
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    lines += ["", "## Table \"balance\" (final λ of Proposal)", "", "| task | paper | ours |", "|---|---|---|"]
+    for t in ("tail2", "tail3", "tail4"):
+        r = runs.get(t)
+        ours = r["lam"].get("proposal") if r else None
+        lines.append(f"| {t} | {PAPER_LAMBDA[t][0]:.3f} ± {PAPER_LAMBDA[t][1]:.3f} | "
+                     + (f"{ours['mean']:.3f} ± {ours['half_width']:.3f} (std {ours['std']:.3f})" if ours else "not run")
+                     + " |")
+    lines += ["", "## Test returns per disturbance (ours)", ""]
+    for t, r in runs.items():
+        st = r["summary"]["stats"]
+        names = list(next(iter(st.values())))
+        lines += [f"**{t}**", "", "| condition | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for c in st:
+            lines.append(f"| {c} | " + " | ".join(_fmt(*st[c][n]) for n in names) + " |")
+        lines.append("")
+    lines += ["## Claims", "", "| claim | our evidence | verdict | rule |", "|---|---|---|---|"]
+    for claim, ev, verdict, rule in claims(runs):
+        lines.append(f"| {claim} | {ev} | **{verdict}** | {rule} |")
+    lines += ["", "## Compute", "", "| task | device | agents | episodes | train wall (s) | eval wall (s) |",
+              "|---|---|---|---|---|---|"]
+    total = 0.0
+    for t, r in runs.items():
+        for ev in r["evals"]:
+            tm = ev.get("timing", {})
+            eps = max(x["episode"] for x in r["rows"])
+            lines.append(f"| {t} | {tm.get('device')} | {tm.get('agents')} | {eps} | {tm.get('train_wall_s', 0):.0f} | "
+                         f"{tm.get('eval_wall_s', 0):.0f} |")
+            total += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
+    lines += ["", f"Total: {total:.0f} s of GPU time in these runs.", ""]
+    if os.path.exists(notes_path):
+        lines += [open(notes_path).read()]
+    with open(out_path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return out_path
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", nargs="+", default=["results/tail3_paper80"])
+    ap.add_argument("--out", default="results/REPRODUCTION.md")
+    ap.add_argument("--notes", default="docs/reproduction_notes.md")
+    args = ap.parse_args()
+    runs = load_runs(args.runs)
+    print(write(runs, args.out, args.notes))
+
+
+if __name__ == "__main__":
+    main()
