@@ -30,14 +30,15 @@ def _read_jsonl(path):
 
 
 def load(run_dir: str):
-    """(metrics rows, eval records) of every group below ``run_dir``."""
+    """(metrics rows, eval records) of every group directory below ``run_dir`` (searched recursively, so
+    a directory holding the outputs of several hosts' seed ranges is merged)."""
     rows, evals = [], []
-    for name in sorted(os.listdir(run_dir)):
-        g = os.path.join(run_dir, name)
-        if not os.path.isdir(g):
+    for root, dirs, files in sorted(os.walk(run_dir)):
+        dirs[:] = sorted(d for d in dirs if d not in ("checkpoints", "tensorboard"))
+        if "metrics.jsonl" not in files and "metrics.jsonl.gz" not in files:
             continue
-        rows += _read_jsonl(os.path.join(g, "metrics.jsonl"))
-        ep = os.path.join(g, "eval.json")
+        rows += _read_jsonl(os.path.join(root, "metrics.jsonl"))
+        ep = os.path.join(root, "eval.json")
         if os.path.exists(ep):
             with open(ep) as f:
                 evals.append(json.load(f))

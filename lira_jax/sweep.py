@@ -48,7 +48,7 @@ PRESETS = {
     "smoke": Preset(episodes=2, episode_length=16, buffer_capacity=0, num_candidates=32, iterations=2,
                     eval_trials=2, seeds=1, replay_chunk=4),
     # the default: a few minutes on a 2-core CPU, long enough for the scores to rise
-    "quick": Preset(episodes=12, episode_length=200, buffer_capacity=0, num_candidates=128, iterations=4,
+    "quick": Preset(episodes=30, episode_length=200, buffer_capacity=0, num_candidates=128, iterations=4,
                     eval_trials=4, seeds=2, replay_chunk=32),
     # the paper's protocol (app:worm, app:learn, app:mpc, section "Numerical verification")
     "paper": Preset(episodes=200, episode_length=500, buffer_capacity=102_400, num_candidates=1024,
@@ -86,6 +86,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
+    p.add_argument("--seed-offset", type=int, default=0,
+                   help="first seed index (default 0): seeds are offset … offset+seeds-1; give each host of a "
+                        "multi-host job its own range and merge with python -m lira_jax.report")
     p.add_argument("--devices", default="all",
                    help="'all' (default) or N: shard the agents of a group over that many local devices "
                         "(the largest number that divides the group's agent count is used)")
@@ -97,6 +100,9 @@ def parse_args(argv=None):
     p.add_argument("--time-limit", type=float, default=None,
                    help="stop (after checkpointing) once this many seconds have passed; exit code 3; "
                         "continue with --resume")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also write TensorBoard scalars to OUT/<task>/<group>/tensorboard (needs tensorboardX: "
+                        "pip install 'lira_jax[tensorboard]')")
     p.add_argument("--no-eval", action="store_true", help="train only")
     p.add_argument("--no-report", action="store_true", help="do not write summary.md / figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -133,8 +139,15 @@ def validate(args) -> None:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
     if args.devices != "all" and not (args.devices.isdigit() and int(args.devices) >= 1):
         raise UsageError(f"--devices {args.devices!r}: 'all' or an integer >= 1")
+    if args.tensorboard:
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboardX") is None:
+            raise UsageError("--tensorboard needs the tensorboardX package: pip install 'lira_jax[tensorboard]'")
     if args.time_limit is not None and args.time_limit <= 0:
         raise UsageError(f"--time-limit {args.time_limit}: must be > 0 seconds")
+    if args.seed_offset < 0:
+        raise UsageError(f"--seed-offset {args.seed_offset}: must be >= 0")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
     if args.backend not in BACKENDS:
@@ -167,7 +180,7 @@ def resolve(args) -> dict:
             "conditions": args.conditions, "seed": args.seed, "backend": args.backend,
             "eval_backend": args.eval_backend, "out": args.out,
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
-            "devices": args.devices}
+            "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset}
 
 
 def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
@@ -232,7 +245,8 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
             gdir = os.path.join(task_dir, gname)
             labels, hypers, init_keys = [], [], []
             for c, cfg in members:
-                for seed in range(s.seeds):
+                offset = resolved.get("seed_offset", 0)
+                for seed in range(offset, offset + s.seeds):
                     labels.append({"task": task, "condition": c, "seed": seed})
                     hypers.append(cfg.hyper())
                     init_keys.append(jax.random.fold_in(jax.random.key(resolved["seed"]), seed))
@@ -253,13 +267,15 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                             if k not in ("episodes", "checkpoint_every", "buffer_capacity")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"]}
             run_key = jax.random.fold_in(jax.random.key(resolved["seed"] + 1), TASKS.index(task))
+            if resolved.get("seed_offset", 0):
+                run_key = jax.random.fold_in(run_key, resolved["seed_offset"])
             t0 = time.perf_counter()
             try:
                 state, history = train.run_group(
                     trainer, labels=labels, hypers=lira.stack_hypers(hypers),
                     init_keys=jax.numpy.stack(init_keys), run_key=run_key, run_dir=gdir, config=fp,
                     resume=resume, progress=progress, desc=f"{task}/{gname} ({len(labels)} agents)",
-                    deadline=deadline)
+                    deadline=deadline, tensorboard=resolved.get("tensorboard", False))
             finally:  # one line per invocation: the wall time of a run resumed across jobs adds up
                 if os.path.isdir(gdir):
                     train.append_jsonl(os.path.join(gdir, "invocations.jsonl"), [{

@@ -437,7 +437,7 @@ class TimeLimitReached(Exception):
 
 def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, run_key, run_dir: str,
               config: dict, resume: bool = False, progress: bool = True, desc: str = "train",
-              deadline: Optional[float] = None):
+              deadline: Optional[float] = None, tensorboard: bool = False):
     """Train one group for ``trainer.config.episodes`` episodes, writing ``run_dir/metrics.jsonl`` (one line
     per agent and episode) and orbax checkpoints in ``run_dir/checkpoints``; resume from the latest one.
 
@@ -476,6 +476,11 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
         os.remove(metrics_path)
 
     steps = cfg.episode_length
+    writer = None
+    if tensorboard:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(os.path.join(run_dir, "tensorboard"))
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -499,6 +504,13 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                 rows.append(row)
             append_jsonl(metrics_path, rows)
             history.extend(rows)
+            if writer is not None:
+                for row in rows:
+                    prefix = f"{row.get('condition', 'agent')}/seed{row.get('seed', row['agent'])}"
+                    for k, v in row.items():
+                        if isinstance(v, float):
+                            writer.add_scalar(f"{prefix}/{k}", v, row["episode"])
+                writer.flush()
             out_of_time = deadline is not None and time.perf_counter() > deadline
             if (ep + 1) % cfg.checkpoint_every == 0 or ep + 1 == cfg.episodes or out_of_time:
                 ckpt.save(ep + 1, state.agents, state.buffers, run_key, history)
@@ -511,5 +523,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
     finally:
         if bar is not None:
             bar.close()
+        if writer is not None:
+            writer.close()
         ckpt.close()
     return state, history

@@ -183,6 +183,15 @@ def test_kill_then_resume(reference_run, tmp_path, cache_dir):
         np.testing.assert_array_equal(a, b)
 
 
+def test_tensorboard_scalars(tmp_path, cache_dir):
+    pytest.importorskip("tensorboardX")
+    out = tmp_path / "tb"
+    _sweep(out, "--tensorboard", "--no-eval", "--no-report", episodes=1)
+    tb = os.path.join(out, "tail3", "main", "tensorboard")
+    events = [f for f in os.listdir(tb) if f.startswith("events.out.tfevents")]
+    assert events and os.path.getsize(os.path.join(tb, events[0])) > 200
+
+
 def test_cli_rejects_bad_arguments_before_compiling(capsys):
     from lira_jax import sweep
 
@@ -212,3 +221,30 @@ def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path, cache_dir):
     assert _rows(out) == _rows(ref_out)
     inv = [json.loads(l) for l in open(os.path.join(out, "tail3", "main", "invocations.jsonl"))]
     assert len(inv) == 2 and all(r["wall_s"] > 0 for r in inv)
+
+
+def test_report_merges_hosts_seed_ranges(tmp_path):
+    """Two hosts' outputs (different --seed-offset) below one directory are merged by the report."""
+    from lira_jax import report
+    from lira_jax.train import append_jsonl, write_json_atomic
+
+    rng = np.random.default_rng(0)
+    for host, seeds in (("host0", (0, 1, 2)), ("host1", (3, 4, 5))):
+        g = tmp_path / host / "tail3" / "main"
+        g.mkdir(parents=True)
+        rows, labels = [], []
+        for c in ("nominal", "proposal"):
+            for sd in seeds:
+                labels.append({"task": "tail3", "condition": c, "seed": sd})
+                for ep in (1, 2):
+                    rows.append({"task": "tail3", "condition": c, "seed": sd, "agent": len(labels) - 1,
+                                 "episode": ep, "score": float(rng.normal()), "gap": 1.0, "lambda": 0.5,
+                                 "dscale": 0.1, "l_m": 0.0, "l_a": 0.0, "gamma": 0.0, "kl": 0.0})
+        append_jsonl(str(g / "metrics.jsonl"), rows)
+        ret = {n: rng.normal(size=(len(labels), 4)).tolist() for n in ("nominal", "brownian3", "brownian6")}
+        write_json_atomic(str(g / "eval.json"), {"labels": labels, "returns": ret})
+    report.write_summary(str(tmp_path))
+    s = json.load(open(tmp_path / "summary.json"))
+    assert len(s["eval"]["iqm"]["proposal"]["nominal"]) == 6  # 3 seeds from each host
+    md = open(tmp_path / "summary.md").read()
+    assert "| proposal | 6 | 2 |" in md
