@@ -27,7 +27,6 @@ gradient of L_qVAE (L_LiRA) alone, so updating the q-VAE with its own AdaTerm an
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -36,7 +35,6 @@ from typing import Any, Callable, NamedTuple, Optional
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from lira_jax import buffer as buffer_lib
@@ -334,7 +332,7 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
         metrics["train_steps"] = count
         return state, metrics
 
-    return QuadrupedLearner(config=cfg, qvae=qv, lira=ll, init=init, train_step=train_step, loss=loss,
+    return QuadrupedLearner(config=cfg, qvae=qv, lira=ll, init=jax.jit(init), train_step=train_step, loss=loss,
                             replay_epoch=replay_epoch, encode=encode, disturb=disturb,
                             lambda_value=lambda_value, plan_params=plan_params, returns_fn=returns_fn,
                             observe=observe, buffer_init=buffer_init, store=store)
