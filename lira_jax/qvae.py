@@ -15,6 +15,8 @@ Math (spec §5, [DERIVED]; q ∈ (0, 1], q = 1 is the ordinary VAE):
   Tsallis relative entropy ``D_q = (1 - ∫ q^q P^{1-q} dz)/(1-q)`` (→ KL as q → 1).
 - Practical bound (the default, spec §5.2): ln_q p(x|z) replaced by ln p(x|z) (still a lower bound since
   ln_q >= ln for q < 1 and w > 0): ``L = E_q[w ln p(x|z)] - D_q``. Read as an adaptive β-VAE, β(z) = 1/w(z).
+  By default w is a weight without gradient (``QVAEConfig.stop_gradient_w``; the bound's value is the same,
+  its gradient is not): see docs/deviations.md, "Quadruped".
 - Diagonal Gaussians (spec §5.3): D_q in closed form, the product over dimensions done as a sum of logs
   and one ``expm1``; log w = (1-q) Σ_d [log N(z_d; 0, 1) - log N(z_d; μ_d, σ_d)] at the reparameterized
   z = μ + σ ε, clipped to ``[-log_w_clip, log_w_clip]`` before ``exp``.
@@ -138,6 +140,9 @@ class QVAEConfig:
     bound: "practical" (E[w ln p(x|z)] - D_q, the default) or "exact" (E[w ln_q p(x|z)] - D_q), spec §5.2.
     log_w_clip: log w is clipped to [-log_w_clip, log_w_clip] before exp (spec §5.4: "about 30").
     num_samples: reparameterized z samples per observation in the loss (spec §5.4: 1).
+    stop_gradient_w: treat w = r^{1-q} as a weight without gradient (the adaptive-β reading, spec §5.4's
+      option; the default here, docs/deviations.md): with the gradient kept, whenever ln p(x|z) < 0 the bound
+      is maximised by pushing w → 0 (posterior far from the prior), which stalls the decoder on 84-dim data.
     min_scale: floor added to both Gaussians' scales (scale = squareplus(raw) + min_scale).
     input_shift, input_scale: fixed per-dimension statistics of the observation (tuples of obs_dim, or
       empty = none). Both networks work on x̃ = (x - shift)/scale: the encoder reads it and the decoder
@@ -150,7 +155,7 @@ class QVAEConfig:
     bound: str = "practical"
     log_w_clip: float = 30.0
     num_samples: int = 1
-    stop_gradient_w: bool = False
+    stop_gradient_w: bool = True
     min_scale: float = 1e-3
     input_shift: tuple = ()
     input_scale: tuple = ()

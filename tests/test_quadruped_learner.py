@@ -91,7 +91,7 @@ def test_replay_epoch_counts_and_learns(trained):
         assert set(QL.METRIC_KEYS) <= set(m) and all(math.isfinite(v) for v in m.values())
         assert m["loss"] == pytest.approx(m["qvae_loss"] + m["lira_loss"], rel=1e-5, abs=1e-4)
     first, last = history[0], history[-1]
-    # measured: q-VAE loss 73 -> -36, RMSE (normalized units) 0.65 -> 0.12, ℓ^m 40 -> -14
+    # measured (CPU): q-VAE loss 73 -> -21, reconstruction RMSE 0.65 -> 0.07, ln p(x|z) -100 -> 107, ℓ^m 40 -> -4
     assert last["qvae_loss"] < first["qvae_loss"] - 50.0, (first["qvae_loss"], last["qvae_loss"])
     assert last["qvae_rmse"] < 0.5 * first["qvae_rmse"]
     assert last["qvae_rec"] > 0.0 > first["qvae_rec"]
