@@ -42,7 +42,7 @@ from lira_jax import lira, mpc
 from lira_jax import qvae as qvae_lib
 from lira_jax.model import mean_rollout_return
 from lira_jax.optim import adaterm
-from lira_jax.quadruped import (ACTION_DIM, DISTURBANCE_DIM, LATENT_DIM, MAX_FORCE_N, OBS_DIM, REWARD_DIM)
+from lira_jax.quadruped import ACTION_DIM, DISTURBANCE_DIM, LATENT_DIM, MAX_FORCE_N, REWARD_DIM
 from lira_jax.quadruped import rewards as rewards_lib
 
 __all__ = ["QuadrupedConfig", "default_lira_config", "make_config", "mpc_config", "ObsBatch", "Transition",
