@@ -1,0 +1,207 @@
+"""``python -m lira_jax.quadruped --robot HOST:PORT [--episodes N] [--out DIR] [--resume] ...``
+
+LiRA's host loop (``lira_jax.quadruped.host``) against a robot that speaks the link protocol
+(docs/link_protocol.md), e.g. the simulated one: ``python -m envs.quadruped_sim --port 47211 --mode
+realtime``. Exit codes: 0 done, 1 robot/link failure, 2 bad arguments (before anything is compiled or
+sent), 130 stopped by Ctrl-C / SIGTERM (after ESTOP; the last complete episode is checkpointed, continue
+with ``--resume``).
+"""
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import math
+import os
+import sys
+
+EXIT_OK, EXIT_LINK, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+PRECISIONS = ("default", "high", "highest")
+#: = lira_jax.quadruped.host.CONDITIONS (repeated so that bad arguments fail before jax is imported)
+CONDITIONS = ("proposal_state", "nominal")
+
+
+def _robot(text: str):
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"--robot: got {text!r}; allowed: HOST:PORT, e.g. 192.168.1.20:47211")
+    try:
+        p = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--robot: port {port!r} is not an integer") from None
+    if not 1 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"--robot: port {p} is outside 1..65535")
+    try:
+        if ipaddress.ip_address(host).version != 4:
+            raise argparse.ArgumentTypeError(f"--robot: {host!r} is not IPv4 (the link is UDP over IPv4)")
+    except ValueError:
+        if not all(part and (part.isalnum() or "-" in part) for part in host.split(".")):
+            raise argparse.ArgumentTypeError(f"--robot: {host!r} is neither an IPv4 address nor a host name") from None
+    return host, p
+
+
+def _positive_int(name):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: an integer >= 1") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name}: got {v}; allowed: an integer >= 1")
+        return v
+    return parse
+
+
+def _nonneg_int(name):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: an integer >= 0") from None
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"{name}: got {v}; allowed: an integer >= 0")
+        return v
+    return parse
+
+
+def _positive_float(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: a number > 0") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: a finite number > 0")
+        return v
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m lira_jax.quadruped",
+                                description="LiRA host loop for a quadruped over the UDP link protocol "
+                                            "(docs/quadruped.md, 'Host loop').")
+    p.add_argument("--robot", type=_robot, required=True, help="the robot's HOST:PORT (UDP)")
+    p.add_argument("--episodes", type=_positive_int("--episodes"), default=160,
+                   help="episodes in total (paper: 160); a resumed run may raise it (default 160)")
+    p.add_argument("--out", default=os.path.join("runs", "quadruped"),
+                   help="run directory: metrics.jsonl, checkpoints/, summary.json (default runs/quadruped)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--condition", choices=CONDITIONS, default="proposal_state",
+                   help="proposal_state: LiRA with state-dependent lambda (paper); nominal: adversary = prior")
+    p.add_argument("--seed", type=_nonneg_int("--seed"), default=0)
+    p.add_argument("--episode-length", type=_positive_int("--episode-length"), default=600,
+                   help="control steps per episode at most (paper: 600 = 30 s)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="no wall-clock deadline: the planner runs all K iterations (robot in lock-step mode)")
+    p.add_argument("--candidates", type=_positive_int("--candidates"), default=256,
+                   help="AccelMPPI candidates per iteration (paper: 256 on the robot; a multiple of 4)")
+    p.add_argument("--horizon", type=_positive_int("--horizon"), default=12, help="planning horizon H (12)")
+    p.add_argument("--iterations", type=_positive_int("--iterations"), default=4,
+                   help="AccelMPPI iterations per step at most, K (4)")
+    p.add_argument("--batch-size", type=_positive_int("--batch-size"), default=32,
+                   help="replay minibatch size (paper: 32)")
+    p.add_argument("--buffer-capacity", type=_positive_int("--buffer-capacity"), default=102400,
+                   help="replay buffer rows (paper: 102,400; FIFO when full)")
+    p.add_argument("--replay-chunk", type=_positive_int("--replay-chunk"), default=32,
+                   help="minibatches per compiled replay call (speed only)")
+    p.add_argument("--planner-reset", choices=("run", "episode"), default="run",
+                   help="planner prior N(0, I) once per run and warm-started across episodes (run), or at "
+                        "every episode start (episode)")
+    p.add_argument("--send-margin-ms", type=float, default=4.0,
+                   help="ms reserved in each 50 ms period after the MPC for sending the command (4)")
+    p.add_argument("--obs-timeout", type=_positive_float("--obs-timeout"), default=0.25,
+                   help="s without an observation before the host's safe stop (ESTOP) ends the episode (0.25)")
+    p.add_argument("--obs-stats", default=None,
+                   help='JSON {"obs_mean": [84], "obs_std": [84]}: fixed q-VAE input statistics (default none)')
+    p.add_argument("--no-explore", action="store_true", help="no exploration noise")
+    p.add_argument("--no-learn", action="store_true", help="collect only (no learning phase)")
+    p.add_argument("--checkpoint-every", type=_positive_int("--checkpoint-every"), default=1,
+                   help="checkpoint after every N episodes (1), and always at the end and on Ctrl-C")
+    p.add_argument("--snapshot-every", type=_nonneg_int("--snapshot-every"), default=0,
+                   help="save the parameters every N episodes (and before learning) under snapshots/ (0: off)")
+    p.add_argument("--matmul-precision", choices=PRECISIONS, default="highest")
+    p.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    return p
+
+
+def _existing_checkpoint(out: str):
+    d = os.path.join(out, "checkpoints")
+    if not os.path.isdir(d):
+        return None
+    steps = [int(n) for n in os.listdir(d) if n.isdigit()]
+    return max(steps) if steps else None
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse exits 2 on bad arguments (0 for --help)
+        return int(e.code or 0)
+
+    def usage(msg: str) -> int:
+        parser.print_usage(sys.stderr)
+        print(f"{parser.prog}: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+
+    from lira_jax.quadruped import host as H
+
+    if not (math.isfinite(args.send_margin_ms) and 0 <= args.send_margin_ms < 50):
+        return usage(f"--send-margin-ms: got {args.send_margin_ms}; allowed: 0 <= ms < 50")
+    shift = scale = ()
+    if args.obs_stats is not None:
+        try:
+            shift, scale = H.load_obs_statistics(args.obs_stats)
+        except ValueError as err:
+            return usage(f"--obs-stats: {err}")
+    try:
+        cfg = H.HostConfig(episodes=args.episodes, episode_length=args.episode_length, condition=args.condition,
+                           seed=args.seed, lockstep=args.lockstep, num_candidates=args.candidates,
+                           horizon=args.horizon, iterations=args.iterations, batch_size=args.batch_size,
+                           buffer_capacity=args.buffer_capacity, replay_chunk=args.replay_chunk,
+                           planner_reset=args.planner_reset,
+                           send_margin_s=args.send_margin_ms / 1e3, explore=not args.no_explore,
+                           learn=not args.no_learn, obs_shift=shift, obs_scale=scale,
+                           checkpoint_every=args.checkpoint_every, snapshot_every=args.snapshot_every)
+    except ValueError as err:
+        return usage(str(err))
+    latest = _existing_checkpoint(args.out)
+    if latest is not None and not args.resume:
+        return usage(f"{args.out} already holds a checkpoint (episode {latest}); pass --resume to continue it, "
+                     "or choose another --out")
+    if latest is not None:
+        from lira_jax.checkpoint import ConfigMismatchError, RunCheckpointer
+
+        ck = RunCheckpointer(os.path.join(args.out, "checkpoints"), H.checkpoint_config(cfg))
+        try:
+            ck.check_config(latest)
+        except ConfigMismatchError as err:
+            return usage(str(err))
+        finally:
+            ck.close()
+
+    import jax
+
+    jax.config.update("jax_default_matmul_precision", args.matmul_precision)
+    from lira_jax.quadruped import link as L
+
+    log = (lambda line: None) if args.quiet else (lambda line: print(line, flush=True))
+    loop = H.HostLoop(cfg, log=log)
+    try:
+        summary = loop.run(args.robot, args.out, resume=args.resume,
+                           link_config={"obs_timeout_s": args.obs_timeout})
+    except H.Interrupted as err:
+        print(f"{parser.prog}: {err}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: aborted; the last complete episode is checkpointed", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (L.LinkError, OSError) as err:
+        print(f"{parser.prog}: link error: {err}", file=sys.stderr)
+        return EXIT_LINK
+    print(f"done: {summary['episodes']} episodes, {summary['steps']} steps, "
+          f"{summary['deadline_misses']} deadline misses; results in {args.out}", flush=True)
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
