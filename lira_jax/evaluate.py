@@ -73,7 +73,7 @@ def brownian_disturbance(key: jax.Array, steps: int, dim: int, scale: float, sig
 # ----------------------------------------------------------------------------------------------------
 # The test protocol: 3 test disturbances × trials per model, IQM per model, robust statistic per condition
 # ----------------------------------------------------------------------------------------------------
-from lira_jax.statistics import iqm, performance_metric, robust_mean_ci, robust_stat  # noqa: E402
+from lira_jax.statistics import iqm, performance_metric, robust_mean_ci, robust_stat  # noqa: E402, F401  (re-exported)
 
 #: The paper's three test disturbances, weakest first.
 TEST_DISTURBANCES = ("nominal", "brownian3", "brownian6")

@@ -19,10 +19,8 @@ Episode loop, metrics files, checkpoints and resume: :func:`run_group`.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
-import math
 import os
 import time
 from dataclasses import dataclass

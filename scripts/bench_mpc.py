@@ -19,7 +19,6 @@ Every call is timed after compile with ``jax.block_until_ready``; median and p99
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import platform

@@ -9,7 +9,7 @@ import pytest
 
 from lira_jax import adversary as A
 from lira_jax import constraints, lira, synthetic
-from lira_jax.model import WorldModel, log_prob_aware, log_prob_marginal
+from lira_jax.model import log_prob_aware
 
 OBS, ACT, DIST = 3, 2, 2
 

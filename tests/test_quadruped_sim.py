@@ -249,7 +249,7 @@ def test_deterministic_for_a_seed_and_seed_changes_the_start():
     obs = []
     for seed in (5, 5, 6):
         sim = QuadrupedSim(seed=seed)
-        o = sim.reset(seed=seed)
+        sim.reset(seed=seed)
         obs.append(run(sim, 10, action=(0.3, 0.1, 0.0, 0.0), force=(20.0, 0.0))[0])
     np.testing.assert_array_equal(obs[0], obs[1])
     assert np.abs(obs[0] - obs[2]).max() > 1e-4
