@@ -197,7 +197,7 @@ def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
     return groups
 
 
-def _backends(settings, args_backend, args_eval_backend):
+def _backends(args_backend, args_eval_backend):
     import jax
 
     on_gpu = jax.default_backend() != "cpu"
@@ -221,7 +221,7 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     out = resolved["out"]
     os.makedirs(out, exist_ok=True)
     train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
-    train_b, eval_b = _backends(s, resolved["backend"], resolved["eval_backend"])
+    train_b, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
     collect = "host" if train_b == "mujoco" else "jit"
     mpc_cfg = mpc.AccelMPPIConfig(horizon=s.horizon, num_candidates=s.num_candidates, iterations=s.iterations)
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
