@@ -595,6 +595,40 @@ def test_robot_estop_and_bye_end_the_episode(fake):
         host.close()
 
 
+def test_copied_hello_cannot_lock_the_host_out():
+    """A copy of the host's HELLO that reaches the robot first from another address (a foreign sender) opens
+    a session there and spends the nonce. That session, never used, must not hold the robot, and the host
+    must draw a new nonce instead of repeating the spent one forever."""
+    robot = ToyRobot(lockstep=True)
+    thief = RawHost()
+    host = host_for(robot.address, rehandshake_after_s=0.1)
+    try:
+        nonce = 0x5EED
+        thief.send(robot, L.encode_hello(seq=1, timestamp=time.monotonic(), nonce=nonce))
+        assert isinstance(thief.recv(), L.Ack) and robot.link.host_addr == thief.sock.getsockname()
+        host._start_handshake("test")
+        host._nonce = nonce  # the host's pending HELLO is the one the thief copied (connect() would draw its own)
+        t0 = time.monotonic()
+        while host.session_token is None and time.monotonic() - t0 < 2.0:
+            host._handshake_tick()
+            host._pump()
+            time.sleep(0.005)
+        c = host.counters
+        assert host.session_token is not None, nonzero(c)
+        assert c["nonce_refreshes"] >= 1 and robot.link.counters["stale"] >= 1, (nonzero(c), nonzero(robot.link.counters))
+        assert robot.link.host_addr == host.address
+        obs = host.reset(timeout=2.0)
+        assert obs is not None and obs.first
+        # the host has used its token: now the session is live and another address is refused
+        thief.send(robot, L.encode_hello(seq=2, timestamp=time.monotonic(), nonce=0xBEEF))
+        assert wait_until(lambda: robot.link.counters["hello_refused"] >= 1)
+        assert robot.link.host_addr == host.address
+    finally:
+        host.close()
+        robot.stop()
+        thief.close()
+
+
 def test_reset_rehandshakes_when_robot_stays_silent():
     fake = FakeRobot()
     host = host_for(fake.address, rehandshake_after_s=0.1)
@@ -697,10 +731,10 @@ def test_robot_link_filters_and_counts():
         assert robot.poll(0.05) is None
         again = h.recv()
         assert again.token == tok and again.seq == ack.seq and robot.counters["acks_resent"] == 1
-        h2.send(robot, L.encode_hello(seq=1, timestamp=now(), nonce=78))  # someone else, while our host is live
-        assert robot.poll(0.05) is None and robot.counters["hello_refused"] == 1 and robot.session_token == tok
         h.send(robot, L.encode_reset(token=tok, seq=next(h.seq), timestamp=now(), episode=1))
         assert isinstance(robot.poll(1.0), L.Reset) and robot.episode == 1
+        h2.send(robot, L.encode_hello(seq=1, timestamp=now(), nonce=78))  # someone else, while our host is live
+        assert robot.poll(0.05) is None and robot.counters["hello_refused"] == 1 and robot.session_token == tok
         buf = np.zeros(84)
         first_seq = robot.send_obs(buf, step=0, robot_time=0.0, phase=0.0, first=True)
         buf[:] = 7.0  # the robot reuses its buffer: a later resend must still carry what was observed

@@ -719,7 +719,7 @@ class HostLinkConfig:
 
 _HOST_COUNTERS = _COMMON_COUNTERS + (
     "superseded", "timeouts", "safe_stops", "estops_sent", "session_changes", "rehandshakes", "incompatible",
-    "hellos_sent", "resets_sent", "reset_timeouts", "cmds_sent", "cmds_resent", "cmds_clipped",
+    "hellos_sent", "nonce_refreshes", "resets_sent", "reset_timeouts", "cmds_sent", "cmds_resent", "cmds_clipped",
     "cmds_inactive", "obs_returned", "episodes",
 )
 
@@ -760,6 +760,7 @@ class HostLink:
         self._nonce: Optional[int] = None  # pending HELLO nonce
         self._session_nonce: Optional[int] = None
         self._last_hello = -math.inf
+        self._handshake_since = -math.inf  # when the pending nonce was drawn
         self._had_session = False
         self._incompatible: Optional[Ack] = None
         self._robot_seq = _SeqWindow()
@@ -1044,9 +1045,18 @@ class HostLink:
         self._token = None
         self._nonce = _new_random64()
         self._last_hello = -math.inf
+        self._handshake_since = self._clock()
 
     def _handshake_tick(self) -> None:
         now = self._clock()
+        if self._nonce is not None and now - self._handshake_since >= self.config.rehandshake_after_s:
+            # no ACK for this nonce for rehandshake_after_s: draw a new one. The robot may hold the old one as
+            # used (a copy of our HELLO opened a session for another sender, or its ACKs are lost while it
+            # already counts the nonce as spent): retrying it would never be answered (docs §5.2).
+            self._nonce = _new_random64()
+            self._handshake_since = now
+            self._last_hello = -math.inf
+            self._c["nonce_refreshes"] += 1
         if self._nonce is not None and now - self._last_hello >= self.config.hello_retry_s:
             self._send(Hello(seq=0, token=0, timestamp=0.0, nonce=self._nonce))
             self._c["hellos_sent"] += 1
@@ -1274,6 +1284,7 @@ class RobotLink:
         self._host_seq = _SeqWindow()
         self._age = _AgeEstimator()
         self._last_host_packet = -math.inf
+        self._confirmed = False  # the session's host has used its token (a RESET/CMD/ESTOP/BYE passed)
         self._episode: Optional[int] = None
         self._stopped = False
         self._latest: Optional[_LatestObs] = None
@@ -1500,6 +1511,7 @@ class RobotLink:
             c[verdict] += 1
             return None
         self._last_host_packet = now
+        self._confirmed = True
         if isinstance(msg, Bye):
             c["accepted"] += 1
             c["bye_received"] += 1
@@ -1572,7 +1584,10 @@ class RobotLink:
             self._ep.send(self._ack_bytes, addr)
             c["acks_resent"] += 1
             return None
-        live = self._token is not None and now - self._last_host_packet < self.config.session_timeout_s
+        # a session is live once its host has used the token (an ACKed HELLO alone does not hold the robot:
+        # a copied or spoofed HELLO must not lock the real host out) and while it keeps speaking
+        live = (self._token is not None and self._confirmed
+                and now - self._last_host_packet < self.config.session_timeout_s)
         if live and addr != self._host:
             c["hello_refused"] += 1  # someone else while our host is alive: never hijack a live session
             return None
@@ -1587,6 +1602,7 @@ class RobotLink:
         while token == old:
             token = _new_random64()
         self._host, self._token, self._nonce = addr, token, msg.nonce
+        self._confirmed = False
         self._old_nonces.append(msg.nonce)
         self._host_seq = _SeqWindow()
         self._host_seq.check(msg.seq)
