@@ -193,8 +193,9 @@ def test_lockstep_episodes_learning_and_stored_data(loop, reference_run):
             assert clipped and row["first_clip_step"] == n
             pos, force = R.clip_ratios(s_next[seg][-1], np)
             assert (pos >= 1.0) == (row["end_reason"] == "clip_r1")
-        else:
-            assert row["end_reason"] == "length" and n == LENGTH and not clipped
+        else:  # the full length, or the robot ended it (fell)
+            assert not clipped and (n == LENGTH) == (row["end_reason"] == "length")
+            assert row["end_reason"] in ("length", "robot_terminated")
         cum += n
         # the learning phase replays the whole buffer once, in minibatches of 8
         assert row["learn_train_steps"] == math.ceil(cum / 8) and row["buffer_size"] == cum

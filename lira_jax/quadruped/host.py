@@ -365,6 +365,7 @@ class EpisodeResult(NamedTuple):
     cycle_s: np.ndarray  # per step: OBS received -> CMD sent
     interrupted: bool
     planner: Any  # the planner state after the last step (the warm start of the next episode)
+    obs_times: np.ndarray  # perf_counter() when each OBS was received (the first: when reset returned)
 
 
 def _stats(x, prefix: str, scale: float = 1.0) -> dict:
@@ -446,6 +447,7 @@ class HostLoop:
         pstate = ctrl.planner_init() if planner is None else planner
         rows = {k: [] for k in ("s", "a", "s_next", "r", "d")}
         steps, cycle, mpc_s, obs_s, iters, lams, ds = [], [], [], [], [], [], []
+        obs_times = [t_obs]
         score = np.zeros(4)
         n_steps = invalid = misses = over_budget = 0
         end = None
@@ -491,6 +493,7 @@ class HostLoop:
                 end = link.end_reason or "no_obs"
                 break
             n_steps += 1
+            obs_times.append(t_obs)
             r, clip = rewards_lib.reward_and_done(nxt.obs, np)
             score += r
             if link.transition_valid(obs, nxt):
@@ -532,7 +535,7 @@ class HostLoop:
              **_stats(cycle, "cycle_ms", 1e3), **_stats(mpc_s, "mpc_ms", 1e3), **_stats(obs_s, "observe_ms", 1e3),
              "collect_s": time.perf_counter() - t_start, "link": _counter_delta(c0, link.counters)}
         return EpisodeResult(metrics=m, rows=out_rows, steps=steps, cycle_s=np.asarray(cycle), interrupted=interrupted,
-                             planner=pstate)
+                             planner=pstate, obs_times=np.asarray(obs_times))
 
     # ---- learning -----------------------------------------------------------------------------------
     def store(self, buf, rows):
