@@ -136,13 +136,15 @@ def test_config_validation():
                        (dict(planner_reset="never"), "planner_reset"), (dict(send_margin_s=0.05), "send_margin_s"),
                        (dict(min_iterations=5), "min_iterations"), (dict(lockstep=1), "lockstep"),
                        (dict(episode_length=700, buffer_capacity=600), "episode_length"),
-                       (dict(obs_shift=(0.0,) * 84), "obs_shift")):
+                       (dict(obs_shift=(0.0,) * 84), "obs_shift"), (dict(rho=0.0), "rho"),
+                       (dict(rho=float("nan")), "rho")):
         with pytest.raises(ValueError, match=field):
             H.HostConfig(**bad)
     cfg = H.HostConfig()
     assert (cfg.episode_length, cfg.num_candidates, cfg.horizon, cfg.iterations) == (600, 256, 12, 4)
     assert cfg.mpc_config().num_candidates == 256 and cfg.learner_config().lira.beta == 5e-3
-    assert cfg.learner_config().lira.state_dependent_lambda
+    assert cfg.learner_config().lira.state_dependent_lambda and cfg.learner_config().lira.rho == 1.5
+    assert H.HostConfig(rho=0.5).learner_config().lira.rho == 0.5
     nominal = H.HostConfig(condition="nominal").learner_config().lira
     assert nominal.lam == 1.0 and math.isinf(nominal.beta)
     from lira_jax.quadruped import __main__ as cli
@@ -312,7 +314,7 @@ def test_cli_bad_arguments_exit_2_before_compiling(tmp_path, capsys, loop, refer
              ["--robot", "::1:47211"], ["--robot", "bad host:1"], ["--robot", "127.0.0.1:1", "--episodes", "0"],
              ["--robot", "127.0.0.1:1", "--candidates", "6"], ["--robot", "127.0.0.1:1", "--condition", "full"],
              ["--robot", "127.0.0.1:1", "--obs-stats", str(tmp_path / "missing.json")],
-             ["--robot", "127.0.0.1:1", "--send-margin-ms", "60"],
+             ["--robot", "127.0.0.1:1", "--send-margin-ms", "60"], ["--robot", "127.0.0.1:1", "--rho", "0"],
              ["--robot", "127.0.0.1:1", "--out", ref_out, *CLI_TINY],  # a checkpoint exists, no --resume
              ["--robot", "127.0.0.1:1", "--out", ref_out, "--resume", "--seed", "3", *CLI_TINY]]  # another config
     for argv in cases:

@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", choices=CONDITIONS, default="proposal_state",
                    help="proposal_state: LiRA with state-dependent lambda (paper); nominal: adversary = prior")
     p.add_argument("--seed", type=_nonneg_int("--seed"), default=0)
+    p.add_argument("--rho", type=_positive_float("--rho"), default=1.5,
+                   help="light-robust tolerance rho of eq:light_robust (paper 1.5; docs/deviations.md)")
     p.add_argument("--episode-length", type=_positive_int("--episode-length"), default=600,
                    help="control steps per episode at most (paper: 600 = 30 s)")
     p.add_argument("--lockstep", action="store_true",
@@ -155,7 +157,7 @@ def main(argv=None) -> int:
             return usage(f"--obs-stats: {err}")
     try:
         cfg = H.HostConfig(episodes=args.episodes, episode_length=args.episode_length, condition=args.condition,
-                           seed=args.seed, lockstep=args.lockstep, num_candidates=args.candidates,
+                           rho=args.rho, seed=args.seed, lockstep=args.lockstep, num_candidates=args.candidates,
                            horizon=args.horizon, iterations=args.iterations, batch_size=args.batch_size,
                            buffer_capacity=args.buffer_capacity, replay_chunk=args.replay_chunk,
                            planner_reset=args.planner_reset,

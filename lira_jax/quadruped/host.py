@@ -101,6 +101,9 @@ class HostConfig:
     episode_length: control steps per episode at most (paper: 600 = 30 s at 20 Hz).
     condition: ``"proposal_state"`` (LiRA, state-dependent λ(s; ζ), β = 5e-3) or ``"nominal"`` (the
       adversary is the prior N(0, σ0), |d| ≤ 3σ0 = 30 N).
+    rho: the light-robust tolerance ρ of eq:light_robust (paper: 1.5). The gap ln p(·|d) − ln p(·) it bounds
+      is in nats of the model's (z', r); its scale depends on the robot, so a robot other than the paper's
+      may need another ρ (docs/quadruped.md, "Learning demonstration").
     seed: seeds the learner's initialization and every random number of the run.
     lockstep: no wall-clock deadline (simulated robot in lock-step mode): all K iterations every step.
     num_candidates, horizon, iterations: AccelMPPI's N_c = 256, H = 12, K = 4 (app:mpc, robot values).
@@ -130,6 +133,7 @@ class HostConfig:
     episodes: int = 160
     episode_length: int = EPISODE_STEPS
     condition: str = "proposal_state"
+    rho: float = 1.5
     seed: int = 0
     lockstep: bool = False
     num_candidates: int = learner_lib.REAL_ROBOT_CANDIDATES
@@ -165,6 +169,7 @@ class HostConfig:
         need(_is_int(self.min_iterations, 0) and self.min_iterations <= self.iterations, "min_iterations",
              f"an integer in [0, iterations = {self.iterations}]")
         need(self.condition in CONDITIONS, "condition", CONDITIONS)
+        need(_is_num(self.rho) and self.rho > 0, "rho", "a finite number > 0")
         need(self.planner_reset in PLANNER_RESETS, "planner_reset", PLANNER_RESETS)
         for f in ("lockstep", "explore", "learn", "terminate_on_clip"):
             need(isinstance(getattr(self, f), bool), f, "True or False")
@@ -190,7 +195,8 @@ class HostConfig:
         if self.obs_scale:
             q = dict(input_scale=tuple(float(x) for x in self.obs_scale),
                      input_shift=tuple(float(x) for x in self.obs_shift))
-        return learner_lib.make_config(self.condition, qvae_overrides=q, batch_size=self.batch_size,
+        return learner_lib.make_config(self.condition, lira_overrides=dict(rho=float(self.rho)), qvae_overrides=q,
+                                       batch_size=self.batch_size,
                                        replay_chunk=self.replay_chunk)
 
     def mpc_config(self) -> mpc.AccelMPPIConfig:
@@ -199,7 +205,9 @@ class HostConfig:
 
 
 #: HostConfig fields that do not define the run (a resumed run may change them).
-_NOT_FINGERPRINTED = ("episodes", "checkpoint_every", "snapshot_every", "reset_timeout_s", "max_failed_resets")
+# (rho is fingerprinted as the learner configuration's LiRAConfig.rho)
+_NOT_FINGERPRINTED = ("episodes", "checkpoint_every", "snapshot_every", "reset_timeout_s", "max_failed_resets",
+                      "rho")
 
 
 def checkpoint_config(config: HostConfig) -> dict:
