@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from typing import Optional
 
 import jax
@@ -91,6 +92,8 @@ class RunCheckpointer:
     """Save / restore the state of one training group in ``directory`` (orbax CheckpointManager)."""
 
     def __init__(self, directory: str, config: dict, keep: int = 2):
+        # orbax refuses relative paths (tensorstore kvstore specs are absolute); a user's --out may be relative
+        directory = os.path.abspath(os.fspath(directory))
         self.directory = directory
         self.config = config
         self.fingerprint = fingerprint(config)

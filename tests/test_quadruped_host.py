@@ -392,11 +392,13 @@ def test_cli_ctrl_c_resume_and_no_torch(cache_dir, loop, reference_run, tmp_path
     finally:
         server.send_signal(signal.SIGINT)
         try:
-            server_out = server.communicate(timeout=20)[0]
+            server_out = server.communicate(timeout=60)[0]  # generous: CI machines can be heavily loaded
         except subprocess.TimeoutExpired:
             server.kill()
-            server_out = server.communicate()[0]
-    stats = json.loads([line for line in server_out.splitlines() if line.startswith("{")][-1])
+            server_out = server.communicate()[0] + "\n[killed after 60 s]"
+    lines = [line for line in server_out.splitlines() if line.startswith("{")]
+    assert lines, f"the simulated robot printed no statistics after SIGINT (exit {server.returncode}):\n{server_out[-3000:]}"
+    stats = json.loads(lines[-1])
     # every episode the robot started was stopped by an ESTOP, the interrupted one included
     assert stats["episodes"] in (done + 1, done + 2), stats  # + the interrupted one if SIGINT came mid-episode
     assert stats["estops"] == stats["episodes"] - stats["falls"] - stats["out_of_field"], stats

@@ -174,6 +174,24 @@ def test_checkpoint_round_trip(trained, tmp_path):
     np.testing.assert_array_equal(np.asarray(L.encode(got, z)), np.asarray(L.encode(state, z)))
 
 
+def test_checkpoint_relative_directory(trained, tmp_path, monkeypatch):
+    """A relative directory (e.g. the CLI's default --out runs/quadruped) works: orbax itself refuses one."""
+    import os
+
+    from lira_jax.checkpoint import RunCheckpointer
+
+    L, state, buf, history = trained
+    monkeypatch.chdir(tmp_path)
+    ck = RunCheckpointer(os.path.join("runs", "ck"), {"task": "quadruped-test"})
+    assert ck.directory == os.path.join(str(tmp_path), "runs", "ck")
+    ck.save(1, state, QL.as_group(buf), jax.random.key(7), history)
+    assert ck.latest_episode() == 1 and os.path.isdir(tmp_path / "runs" / "ck" / "1")
+    got, _, _, _ = ck.restore(1, L.init(jax.random.key(99)), QL.as_group(L.buffer_init(512)))
+    ck.close()
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(got)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 # ------------------------------------------------------------------------------------------------
 # State-dependent λ(s; ζ) on a latent-space toy
 # ------------------------------------------------------------------------------------------------
