@@ -98,8 +98,10 @@ def start_server(port: int, seed: int, ema_alpha: float, log_path: str) -> subpr
     """The simulated robot as its own process (``envs.quadruped_sim.serve`` in lock-step mode)."""
     env = dict(os.environ, PYTHONPATH=ROOT)
     log = open(log_path, "a")
-    code = ("import json; from envs.quadruped_sim import serve, QuadrupedConfig; "
-            f"print(json.dumps(serve(port={port}, mode='lockstep', seed={seed}, "
+    # SIGINT sets serve()'s stop event (explicitly: a background process may have inherited SIGINT ignored)
+    code = ("import json, signal, threading; from envs.quadruped_sim import serve, QuadrupedConfig; "
+            "ev = threading.Event(); signal.signal(signal.SIGINT, lambda *a: ev.set()); "
+            f"print(json.dumps(serve(port={port}, mode='lockstep', seed={seed}, stop=ev, "
             f"config=QuadrupedConfig(ema_alpha={ema_alpha!r}), log=print), default=str), flush=True)")
     return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
 

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 
 
 def main(argv=None) -> int:
@@ -29,7 +31,13 @@ def main(argv=None) -> int:
     try:
         config = QuadrupedConfig(sensor_noise_scale=a.sensor_noise)
         from .server import serve
-        stats = serve(a.port, host=a.host, mode=a.mode, seed=a.seed, config=config, duration_s=a.duration,
+
+        # Ctrl-C / SIGTERM end the loop through its stop event (explicit handlers: a process started in the
+        # background inherits SIGINT ignored, and Python then raises no KeyboardInterrupt)
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        stats = serve(a.port, host=a.host, mode=a.mode, seed=a.seed, config=config, duration_s=a.duration, stop=stop,
                       restart_after_steps=a.restart_after_steps, allowed_hosts=a.allow_host,
                       log=None if a.quiet else (lambda line: print(line, flush=True)))
     except (ValueError, ImportError, OSError) as err:
