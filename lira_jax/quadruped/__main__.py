@@ -39,28 +39,24 @@ def _robot(text: str):
     return host, p
 
 
-def _positive_int(name):
+def _int_at_least(name, low):
     def parse(text):
         try:
             v = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: an integer >= 1") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name}: got {v}; allowed: an integer >= 1")
+            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: an integer >= {low}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"{name}: got {v}; allowed: an integer >= {low}")
         return v
     return parse
+
+
+def _positive_int(name):
+    return _int_at_least(name, 1)
 
 
 def _nonneg_int(name):
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: an integer >= 0") from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name}: got {v}; allowed: an integer >= 0")
-        return v
-    return parse
+    return _int_at_least(name, 0)
 
 
 def _positive_float(name):
