@@ -224,7 +224,12 @@ def write_summary(run_dir: str) -> str:
     coll = [r["wall_collect_s"] for r in rows if "wall_collect_s" in r]
     learn = [r["wall_learn_s"] for r in rows if "wall_learn_s" in r]
     if coll:
-        lines.append(f"Per episode: collection {np.median(coll):.2f} s, learning {np.median(learn):.2f} s "
+        split = ""
+        pol = [r["wall_policy_s"] for r in rows if "wall_policy_s" in r]
+        if pol:
+            env_s = [r["wall_env_s"] for r in rows if "wall_env_s" in r]
+            split = f" (of which policy {np.median(pol):.2f} s, native physics {np.median(env_s):.2f} s)"
+        lines.append(f"Per episode: collection {np.median(coll):.2f} s{split}, learning {np.median(learn):.2f} s "
                      f"(medians); last episode learning {learn[-1]:.2f} s.")
         lines.append("")
     path = os.path.join(run_dir, "summary.md")

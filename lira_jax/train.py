@@ -122,6 +122,9 @@ class Rollout(NamedTuple):
     action: Any  # [T, B, a]
     disturbance: Any  # [T, B, k]
     reward: Any  # [T, B]
+    # host driver only: seconds spent in the jitted policy (incl. transfers) and in native physics
+    policy_s: float = float("nan")
+    env_s: float = float("nan")
 
 
 def rollout_host(env, step_fn: Callable, carry, key, batch_shape, steps: int,
@@ -137,18 +140,24 @@ def rollout_host(env, step_fn: Callable, carry, key, batch_shape, steps: int,
     rew = np.zeros((steps, b), np.float32)
     obs[0] = env_state.obs
     policy_key = jax.random.fold_in(key, 1)
+    policy_s = env_s = 0.0
     for t in range(steps):
+        t0 = time.perf_counter()
         o = obs[t].reshape(tuple(batch_shape) + (env.obs_size,))
         o = shard_agents(o, mesh) if mesh is not None else jnp.asarray(o)
         carry, a, d = step_fn(carry, o, policy_key, t)
-        a = np.asarray(a).reshape(b, -1)
-        d = np.asarray(d).reshape(b, -1) if disturbances is None else disturbances[:, t]
+        a, d = jax.device_get((a, d))  # one synchronisation for both
+        a = a.reshape(b, -1)
+        d = d.reshape(b, -1) if disturbances is None else disturbances[:, t]
+        t1 = time.perf_counter()
         env_state = env.step_batch(env_state, a, d)
+        env_s += time.perf_counter() - t1
+        policy_s += t1 - t0
         act[t], dist[t], rew[t] = a, d, env_state.reward
         obs[t + 1] = env_state.obs
         if progress is not None:
             progress(t)
-    return carry, Rollout(obs, act, np.clip(dist, -1.0, 1.0), rew)
+    return carry, Rollout(obs, act, np.clip(dist, -1.0, 1.0), rew, policy_s, env_s)
 
 
 def rollout_jit(env, step_fn: Callable, carry, key, batch_shape, steps: int, disturbances=None):
@@ -499,6 +508,8 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                 row.update({k: float(v[i]) for k, v in m.items()})
                 row.update(wall_collect_s=t1 - t0, wall_learn_s=t2 - t1,
                            env_steps_per_s=len(labels) * steps / max(t1 - t0, 1e-9))
+                if np.isfinite(float(ro.policy_s)):  # host driver: where the collection time went
+                    row.update(wall_policy_s=float(ro.policy_s), wall_env_s=float(ro.env_s))
                 rows.append(row)
             append_jsonl(metrics_path, rows)
             history.extend(rows)

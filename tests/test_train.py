@@ -24,7 +24,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EPISODES = 3
 SMOKE_ARGS = ["--preset", "smoke", "--conditions", "nominal,proposal", "--no-progress"]
-VOLATILE = ("wall_collect_s", "wall_learn_s", "env_steps_per_s")
+VOLATILE = ("wall_collect_s", "wall_learn_s", "env_steps_per_s", "wall_policy_s", "wall_env_s")
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +86,11 @@ def test_smoke_end_to_end(reference_run):
     for r in rows:
         assert r["train_steps"] == math.ceil(16 * r["episode"] / 32)
         assert all(np.isfinite(r[k]) for k in ("score", "l_m", "l_a", "gap", "lambda", "kl"))
+    # the host driver splits its collection time into policy and native physics
+    from lira_jax.train import read_jsonl
+    for r in read_jsonl(os.path.join(task, "main", "metrics.jsonl")):
+        assert 0 < r["wall_policy_s"] and 0 < r["wall_env_s"]
+        assert r["wall_policy_s"] + r["wall_env_s"] <= r["wall_collect_s"]
     nominal = [r for r in rows if r["condition"] == "nominal"]
     assert all(r["lambda"] == 1.0 and r["dscale"] < 0.2 / 3 * 3 for r in nominal)
     with open(os.path.join(task, "main", "eval.json")) as f:
@@ -93,7 +98,7 @@ def test_smoke_end_to_end(reference_run):
     assert set(ev["returns"]) == {"nominal", "brownian3", "brownian6"}
     assert np.asarray(ev["returns"]["brownian6"]).shape == (agents, 2)
     md = open(os.path.join(task, "summary.md")).read()
-    for needle in ("Test performance", "eq:metric", "Table \"balance\"", "learn_lambda.png"):
+    for needle in ("Test performance", "eq:metric", "Table \"balance\"", "learn_lambda.png", "native physics"):
         assert needle in md
     for fig in ("learn_score.png", "learn_gap.png", "learn_lambda.png", "learn_dscale.png",
                 "test_performance.png"):
