@@ -9,6 +9,8 @@ if [ ! -d /tmp/site/mujoco ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+# compiled programs survive between the commands of one held machine (each resume would recompile)
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 nvidia-smi -L
 python3 -m lira_jax.sweep --preset paper --task tail3 --conditions nominal,full,proposal --out "$RUN" \
   --resume --time-limit "$LIMIT" --no-progress "$@" 2>&1 | grep -v -i warp | tail -30
