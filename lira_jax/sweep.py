@@ -82,6 +82,9 @@ def parse_args(argv=None):
                         "episode with MJX), or 'auto' (mujoco; see results/bench_env.md)")
     p.add_argument("--eval-backend", default="auto",
                    help="evaluation: 'mujoco', 'mjx', or 'auto' (mjx on GPU, mujoco on CPU)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="worker threads of the native-MuJoCo physics (default: CPU count, at most 16); "
+                        "does not change any result")
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
@@ -132,7 +135,7 @@ def validate(args) -> None:
     args.conditions = conds
     if args.preset not in PRESETS:
         raise UsageError(f"--preset {args.preset!r}: allowed {', '.join(PRESETS)}")
-    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every"):
+    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads"):
         v = getattr(args, name)
         if v is not None and v < 1:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
@@ -179,7 +182,8 @@ def resolve(args) -> dict:
             "conditions": args.conditions, "seed": args.seed, "backend": args.backend,
             "eval_backend": args.eval_backend, "out": args.out,
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
-            "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset}
+            "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
+            "threads": args.threads}
 
 
 def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
@@ -230,8 +234,9 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     device = jax.devices()[0]
     summary = {}
     for task in resolved["tasks"]:
-        env = worm.make(task, train_b)
-        env_eval = env if eval_b == train_b else worm.make(task, eval_b)
+        native = {"nthread": resolved["threads"]} if resolved.get("threads") else {}
+        env = worm.make(task, train_b, **(native if train_b == "mujoco" else {}))
+        env_eval = env if eval_b == train_b else worm.make(task, eval_b, **(native if eval_b == "mujoco" else {}))
         overrides = {}
         if resolved.get("normalize", True):
             st = worm.data_statistics(task)

@@ -202,7 +202,8 @@ def test_cli_rejects_bad_arguments_before_compiling(capsys):
 
     for bad, needle in ((["--task", "tail5"], "--task"), (["--conditions", "nominal,adv"], "unknown adv"),
                         (["--seeds", "0"], "--seeds"), (["--preset", "huge"], "--preset"),
-                        (["--backend", "gpu"], "--backend"), (["--conditions", "full,full"], "duplicates")):
+                        (["--backend", "gpu"], "--backend"), (["--conditions", "full,full"], "duplicates"),
+                        (["--threads", "0"], "--threads")):
         with pytest.raises(SystemExit) as e:
             sweep.parse_args(bad)
         assert e.value.code == 2
