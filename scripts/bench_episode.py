@@ -21,7 +21,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str):
+def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None):
     import jax
     import numpy as np
 
@@ -29,7 +29,7 @@ def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, tas
     from lira_jax import agent as agent_lib
     from lira_jax import lira, mpc, train
 
-    env = worm.make(task, "mujoco" if collect == "host" else "mjx")
+    env = worm.make(task, "mujoco", nthread=threads) if collect == "host" else worm.make(task, "mjx")
     conds = ["nominal", "full", "proposal"]
     cfgs = [lira.preset(conds[i % 3], env.obs_size, env.action_size, env.disturbance_size) for i in range(agents)]
     ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates))
@@ -55,7 +55,8 @@ def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, tas
     n_steps = float(np.mean(m["train_steps"]))
     return dict(agents=agents, collect=collect, steps=steps, buffer_rows=int(st.buffers.size[0]),
                 candidates=candidates, first_collect_s=warm_collect, collect_s=collect_s,
-                control_steps_per_s=steps / collect_s, first_learn_s=warm_learn, learn_s=learn_s,
+                control_steps_per_s=steps / collect_s, policy_s=float(ro.policy_s), env_s=float(ro.env_s),
+                first_learn_s=warm_learn, learn_s=learn_s,
                 train_steps=n_steps, train_steps_per_s=n_steps / learn_s,
                 agent_episodes_per_s=agents / (collect_s + learn_s))
 
@@ -80,6 +81,7 @@ def main():
     ap.add_argument("--fill", type=int, default=10_000, help="buffer rows per agent for the learning timing")
     ap.add_argument("--candidates", type=int, default=1024)
     ap.add_argument("--task", default="tail3")
+    ap.add_argument("--threads", type=int, default=None, help="native physics worker threads (host driver)")
     ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -90,7 +92,7 @@ def main():
     rows = []
     for collect in args.collect:
         for a in args.agents:
-            r = bench(a, collect, args.steps, args.fill, args.candidates, args.task)
+            r = bench(a, collect, args.steps, args.fill, args.candidates, args.task, args.threads)
             print(json.dumps(r), flush=True)
             rows.append(r)
     for collect in args.collect:
@@ -107,10 +109,12 @@ def main():
     md = [f"# One training episode ({info['device_kind']}, jax {info['jax']}, precision {args.precision})", "",
           f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
           f"over {args.fill} rows per agent in minibatches of 32.", "",
-          "| driver | agents | collect s | control steps/s | learn s | train steps/s | agent-episodes/s | speed-up vs 1 |",
-          "|---|---|---|---|---|---|---|---|"]
+          "| driver | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "
+          "agent-episodes/s | speed-up vs 1 |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['collect']} | {r['agents']} | {r['collect_s']:.2f} | {r['control_steps_per_s']:.0f} | "
+        md.append(f"| {r['collect']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
+                  f"{r['control_steps_per_s']:.0f} | "
                   f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
                   f"{r.get('speedup_vs_1_agent', float('nan')):.1f} |")
     with open(out.replace(".json", ".md"), "w") as f:

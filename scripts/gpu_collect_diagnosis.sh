@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Where does a training episode's collection time go on the GPU machine? (issue 5: the Tail3 paper run
+# collected at 9.4 ms per control step, the episode benchmark at 5.7.) One command, about 6 minutes:
+#   1. native physics alone, 36 worms, 1/4/8/16 threads;
+#   2. the sweep's own path (paper preset, 4 episodes, no evaluation) with 16 and 4 physics threads:
+#      per-episode policy vs physics seconds from its metrics;
+#   3. the episode benchmark, 1 and 36 agents, host driver, 500 steps (the speed-up side by side).
+# Results into $OUT: env.json, sweep_<threads>.jsonl, bench_episode.{json,md}, cpu.txt.
+set -u
+if [ ! -d /tmp/site/mujoco ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+O=${OUT:-/tmp/diag_out}; mkdir -p "$O"
+{ nvidia-smi -L; nproc; lscpu | grep -E "Model name|^CPU\(s\)|Thread|MHz"; } | tee "$O/cpu.txt"
+python3 scripts/bench_env.py --backends mujoco --native-batches 36 --nthreads 1,4,8,16 --out "$O/env.json" \
+  2>&1 | grep -v -i warn | tail -8
+for th in 16 4; do
+  rm -rf /tmp/diag_$th
+  python3 -m lira_jax.sweep --preset paper --task tail3 --episodes 4 --no-eval --no-report --no-progress \
+    --threads $th --out /tmp/diag_$th 2>&1 | grep -v -i warn | tail -3
+  cp /tmp/diag_$th/tail3/main/metrics.jsonl "$O/sweep_$th.jsonl"
+  python3 - "$O/sweep_$th.jsonl" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+for r in rows[::36]:
+    print(f"threads {sys.argv[1][-8:]} ep {r['episode']}: collect {r['wall_collect_s']:.2f} s = policy "
+          f"{r['wall_policy_s']:.2f} + physics {r['wall_env_s']:.2f}; learn {r['wall_learn_s']:.2f} s")
+PY
+done
+python3 scripts/bench_episode.py --agents 1 36 --collect host --steps 500 --out "$O/bench_episode.json" \
+  2>&1 | grep -v -i warn | tail -6
+ls -la "$O"
