@@ -4,7 +4,8 @@
 #   1. native physics alone, 36 worms, 1/4/8/16 threads;
 #   2. the sweep's own path (paper preset, 4 episodes, no evaluation) with 16 and 4 physics threads:
 #      per-episode policy vs physics seconds from its metrics;
-#   3. the episode benchmark, 1 and 36 agents, host driver, 500 steps (the speed-up side by side).
+#   3. the episode benchmark, 1 and 36 agents, host driver, 500 steps (the speed-up side by side);
+#   4. the planner alone at matmul precision highest vs default; GPU clocks/power logged throughout.
 # Results into $OUT: env.json, sweep_<threads>.jsonl, bench_episode.{json,md}, cpu.txt.
 set -u
 if [ ! -d /tmp/site/mujoco ]; then
@@ -13,6 +14,9 @@ fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 O=${OUT:-/tmp/diag_out}; mkdir -p "$O"
+nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.max.sm,power.draw,temperature.gpu,utilization.gpu \
+  --format=csv -lms 2000 > "$O/smi.csv" 2>&1 &
+SMI=$!
 { nvidia-smi -L; nproc; lscpu | grep -E "Model name|^CPU\(s\)|Thread|MHz"; } | tee "$O/cpu.txt"
 python3 scripts/bench_env.py --backends mujoco --native-batches 36 --nthreads 1,4,8,16 --out "$O/env.json" \
   2>&1 | grep -v -i warn | tail -8
@@ -31,4 +35,9 @@ PY
 done
 python3 scripts/bench_episode.py --agents 1 36 --collect host --steps 500 --out "$O/bench_episode.json" \
   2>&1 | grep -v -i warn | tail -6
+for prec in highest default; do
+  python3 scripts/bench_mpc.py --cases vmap36_1024,single_1024 --calls 100 --matmul-precision $prec \
+    --out "$O/mpc_$prec.json" 2>&1 | grep -E "^\| (vmap|single)" 
+done
+kill $SMI
 ls -la "$O"
