@@ -37,7 +37,7 @@ python3 scripts/bench_episode.py --agents 1 36 --collect host --steps 500 --out 
   2>&1 | grep -v -i warn | tail -6
 for prec in highest default; do
   python3 scripts/bench_mpc.py --cases vmap36_1024,single_1024 --calls 100 --matmul-precision $prec \
-    --out "$O/mpc_$prec.json" 2>&1 | grep -E "^\| (vmap|single)" 
+    --out "$O/mpc_$prec.json" 2>&1 | grep -E "^(vmap|single)"
 done
 kill $SMI
 ls -la "$O"
