@@ -56,7 +56,8 @@ def make(lira_config: lira.LiRAConfig, mpc_config: mpc.AccelMPPIConfig = mpc.Acc
     def act(params, hyper, planner_state, obs, key, explore) -> StepOut:
         """One control step from explicit pieces of the state (cheap to pass through jit each step)."""
         k_plan, k_noise, k_dist = jax.random.split(key, 3)
-        returns_fn = functools.partial(mean_rollout_return, model, params["model"], obs)
+        returns_fn = functools.partial(mean_rollout_return, model, params["model"], obs,
+                                       unroll=mpc_config.unroll)
         plan, planner_state, info = planner.solve(planner_state, returns_fn, k_plan)
         noise = info.scale[0] * jax.random.normal(k_noise, plan[0].shape)
         action = jnp.clip(plan[0] + jnp.where(explore, noise, 0.0), lo, hi)

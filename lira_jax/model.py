@@ -133,15 +133,16 @@ def mean_step(model: WorldModel, params, s, a):
     return split_target(model, loc)
 
 
-def mean_rollout_return(model: WorldModel, params, s0, actions):
+def mean_rollout_return(model: WorldModel, params, s0, actions, unroll: bool = False):
     """Sum of predicted rewards (all components, utility = sum) along the mean rollout.
 
     s0: [obs_dim]; actions: [N, H, action_dim] → returns [N]. This is AccelMPPI's ``returns_fn``.
+    ``unroll``: the H steps as straight-line code (``lax.scan(unroll=True)``), same arithmetic.
     """
     def step(s, a):
         s_next, r = mean_step(model, params, s, a)
         return s_next, jnp.sum(r, axis=-1)
 
     s = jnp.broadcast_to(s0, (actions.shape[0],) + s0.shape)
-    _, rewards = jax.lax.scan(step, s, jnp.swapaxes(actions, 0, 1))
+    _, rewards = jax.lax.scan(step, s, jnp.swapaxes(actions, 0, 1), unroll=bool(unroll))
     return jnp.sum(rewards, axis=0)

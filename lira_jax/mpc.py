@@ -78,6 +78,10 @@ class AccelMPPIConfig:
         by Gumbel-top-k), ``"top"`` (deterministic top-N of g), ``"replacement"`` (Honda: with replacement).
       normalize_returns: standardise the returns of each iteration before weighting (off in the paper;
         for reward scales where β = 1 makes the weights one-hot, spec §4).
+      unroll: compile ``solve`` with the full budget of K iterations (and the agent's H-step model
+        rollout) as straight-line code instead of XLA loops. The same arithmetic; on a GPU, where one
+        control step is bound by kernel-launch latency, fewer launches and loop round trips
+        (results/bench_policy_gpu.md). Longer compiles.
     """
 
     horizon: int = 12
@@ -101,6 +105,7 @@ class AccelMPPIConfig:
     rejection_rule: str = "honda"
     selection: str = "gumbel"
     normalize_returns: bool = False
+    unroll: bool = False
 
     def __post_init__(self):
         def fail(name, allowed):
@@ -111,7 +116,7 @@ class AccelMPPIConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 fail(name, "an integer >= 1")
-        for name in ("accelerate", "rejection", "time_shift", "normalize_returns"):
+        for name in ("accelerate", "rejection", "time_shift", "normalize_returns", "unroll"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, "True or False")
         floats = ("keep_ratio", "step_size", "inverse_temperature", "negative_ratio", "slowdown_gain",
@@ -504,6 +509,11 @@ def accel_mppi(config: AccelMPPIConfig = AccelMPPIConfig(), action_dim: int = 1)
         return mean, new_state, info
 
     def solve(state: PlannerState, returns_fn: ReturnsFn, key: Array, num_iterations=None):
+        if num_iterations is None and cfg.unroll:
+            carry = begin(state, key)
+            for _ in range(cfg.iterations):
+                carry = iterate(carry, returns_fn)
+            return finish(carry, state)
         if num_iterations is None:
             budget = jnp.asarray(cfg.iterations, jnp.int32)
         else:
