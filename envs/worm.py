@@ -349,8 +349,9 @@ def make(task: str = "tail3", backend: str = "mjx", *, nthread: int | None = Non
     """Build a worm task: ``task`` in tail2/tail3/tail4, ``backend`` in "mjx" / "mujoco".
 
     ``options`` are :class:`WormConfig` fields (e.g. ``head_max_torque=5.0, iterations=4``).
-    ``nthread`` (native backend only): worker threads for ``step_batch`` (default: CPU count, at
-    most 16; every thread gets at least 4 worms, so batches below 8 run on the calling thread).
+    ``nthread`` (native backend only): worker threads for ``step_batch`` (default: a quarter
+    of the CPU count, 1 to 4; every thread gets at least 4 worms, so batches below 8 run on the calling
+    thread).
     """
     if backend not in BACKENDS:
         raise ValueError(f"make: backend={backend!r}; allowed: {BACKENDS}")
@@ -479,7 +480,12 @@ def _make_native(config: WormConfig, nthread: int | None) -> Env:
 
     mj_model, idx = build_model(config)
     if nthread is None:
-        nthread = min(os.cpu_count() or 1, 16)
+        # In training the physics alternates with the wait for the planner, and idle worker threads are
+        # slow to wake: 36 worms on the 16-core GPU machine took 3.1 ms per control step with 16 threads
+        # and 2.5 ms with 4 inside the sweep (1.3-2.9 ms back to back; results/collect_diagnosis_gpu.md);
+        # on the 2-core CPU machine one thread is the fastest after a pause (results/physics_gaps_cpu.md)
+        cpus = os.cpu_count() or 1
+        nthread = 1 if cpus < 4 else min(cpus // 4, 4)
     if not (isinstance(nthread, int) and nthread >= 1):
         raise ValueError(f"make: nthread={nthread!r}; allowed: an int >= 1")
     nu = config.n_joints

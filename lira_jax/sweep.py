@@ -83,7 +83,7 @@ def parse_args(argv=None):
     p.add_argument("--eval-backend", default="auto",
                    help="evaluation: 'mujoco', 'mjx', or 'auto' (mjx on GPU, mujoco on CPU)")
     p.add_argument("--threads", type=int, default=None,
-                   help="worker threads of the native-MuJoCo physics (default: CPU count, at most 16); "
+                   help="worker threads of the native-MuJoCo physics (default: a quarter of the CPU count, 1 to 4); "
                         "does not change any result")
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
@@ -227,7 +227,10 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
     train_b, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
     collect = "host" if train_b == "mujoco" else "jit"
-    mpc_cfg = mpc.AccelMPPIConfig(horizon=s.horizon, num_candidates=s.num_candidates, iterations=s.iterations)
+    # unrolled planner loops: the same plans, ~10 % less time per control step on an H100
+    # (results/bench_policy_gpu.md)
+    mpc_cfg = mpc.AccelMPPIConfig(horizon=s.horizon, num_candidates=s.num_candidates, iterations=s.iterations,
+                                  unroll=True)
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
                              collect=collect, checkpoint_every=s.checkpoint_every)

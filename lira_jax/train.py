@@ -248,7 +248,14 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
         return (params, hyper, planner), a, d
 
     if config.collect == "host":
-        step_host = jax.jit(step_fn)
+        # params and hyper are inputs only: returning them (as step_fn does) would make XLA write copies
+        # of every parameter leaf at every control step
+        _policy_host = jax.jit(policy)
+
+        def step_host(carry, obs, key, t):
+            params, hyper, planner = carry
+            planner, a, d = _policy_host(params, hyper, planner, obs, key, t)
+            return (params, hyper, planner), a, d
 
         def rollout(params, hyper, key, progress):
             a = jax.tree.leaves(hyper)[0].shape[0]

@@ -332,6 +332,29 @@ def test_step_wise_api_equals_solve_with_budget():
     assert not np.allclose(solve(state, params, key, 1)[0], solve(state, params, key, 4)[0])
 
 
+def test_unrolled_solve_equals_the_looped_one():
+    """AccelMPPIConfig.unroll compiles the K iterations as straight-line code: the same plan (to float
+    rounding), over several warm-started control steps."""
+    looped = mpc.accel_mppi(_SMALL, 2)
+    unrolled = mpc.accel_mppi(dataclasses.replace(_SMALL, unroll=True), 2)
+    params = _params(3)
+
+    def run(pl):
+        step = jax.jit(lambda s, k: pl.solve(s, jax.tree_util.Partial(_mlp_returns, params), k))
+        state, out = pl.init(), []
+        for t in range(3):
+            mean, state, info = step(state, jax.random.PRNGKey(t))
+            out.append((mean, info.iterations, info.scale))
+        return out
+
+    for (m1, k1, s1), (m2, k2, s2) in zip(run(looped), run(unrolled)):
+        assert int(k1) == int(k2) == _SMALL.iterations
+        np.testing.assert_allclose(m1, m2, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(s1, s2, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="unroll"):
+        C(unroll=1)
+
+
 def test_vmap_over_agents_and_no_recompile_between_steps():
     pl = _small_compiled()[0]
     agents = 6

@@ -1,0 +1,74 @@
+"""Native worm physics back to back vs after a pause (what the host driver sees: every control step's
+physics follows a wait for the planner, during which the worker threads go to sleep).
+
+For each thread count: ms per control step of ``env.step_batch`` for 36 worms, (a) back to back, (b) after
+``--gap-ms`` of sleep, (c) after the same time of busy-waiting on the calling thread.
+
+    python scripts/bench_physics_gaps.py [--threads 1 2 4 8] [--gap-ms 5] [--out results/physics_gaps_<host>.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--batch", type=int, default=36)
+    ap.add_argument("--gap-ms", type=float, default=5.0)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    import jax
+    import numpy as np
+
+    import envs.worm as worm
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for nth in args.threads:
+        if nth > (os.cpu_count() or 1):
+            continue
+        env = worm.make("tail3", "mujoco", nthread=nth)
+        for mode in ("back_to_back", "after_sleep", "after_spin"):
+            es = env.reset_batch(jax.random.key(0), args.batch)
+            ts = []
+            for _ in range(args.steps):
+                if mode == "after_sleep":
+                    time.sleep(args.gap_ms / 1e3)
+                elif mode == "after_spin":
+                    t0 = time.perf_counter()
+                    while time.perf_counter() - t0 < args.gap_ms / 1e3:
+                        pass
+                a = rng.uniform(-1, 1, (args.batch, env.action_size))
+                d = rng.normal(0, 0.3, (args.batch, env.disturbance_size))
+                t1 = time.perf_counter()
+                es = env.step_batch(es, a, d)
+                ts.append(time.perf_counter() - t1)
+            rows.append(dict(threads=nth, mode=mode, median_ms=float(np.median(ts[20:]) * 1e3)))
+            print(json.dumps(rows[-1]), flush=True)
+    host = "gpu_host" if any(d.platform == "gpu" for d in jax.devices()) else "cpu"
+    out = args.out or f"results/physics_gaps_{host}.json"
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    info = dict(cpu_count=os.cpu_count(), batch=args.batch, gap_ms=args.gap_ms, steps=args.steps)
+    with open(out, "w") as f:
+        json.dump(dict(info=info, rows=rows), f, indent=2)
+    md = [f"# Native physics after a pause ({os.cpu_count()} CPU cores, {args.batch} worms, gap "
+          f"{args.gap_ms:g} ms)", "", "ms per control step (median)", "",
+          "| threads | back to back | after sleep | after busy-wait |", "|---|---|---|---|"]
+    for nth in sorted({r["threads"] for r in rows}):
+        v = {r["mode"]: r["median_ms"] for r in rows if r["threads"] == nth}
+        md.append(f"| {nth} | {v['back_to_back']:.2f} | {v['after_sleep']:.2f} | {v['after_spin']:.2f} |")
+    with open(out.replace(".json", ".md"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
