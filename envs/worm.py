@@ -541,10 +541,12 @@ def _make_native(config: WormConfig, nthread: int | None) -> Env:
             _advance(datas, ctrl, qpos, qvel, 0, n)
         else:
             if not pool:
-                pool.append(ThreadPoolExecutor(max_workers=nthread, thread_name_prefix="worm"))
+                pool.append(ThreadPoolExecutor(max_workers=nthread - 1, thread_name_prefix="worm"))
             bounds = np.linspace(0, n, workers + 1).astype(int)
             futures = [pool[0].submit(_advance, datas, ctrl, qpos, qvel, bounds[j], bounds[j + 1])
-                       for j in range(workers)]
+                       for j in range(1, workers)]
+            # the calling thread takes the first share: its work hides the workers' wake-up
+            _advance(datas, ctrl, qpos, qvel, bounds[0], bounds[1])
             for f in futures:
                 f.result()
         tip = head_tip_x(np, config, qpos, idx)

@@ -224,16 +224,20 @@ def _native_rollout(env, key, actions, disturbances):
 def test_determinism_and_threads():
     env1 = worm.make("tail3", "mujoco", nthread=1)
     env2 = worm.make("tail3", "mujoco", nthread=2)
+    env4 = worm.make("tail3", "mujoco", nthread=4)
     rng = np.random.default_rng(4)
-    a = rng.uniform(-1, 1, (30, 8, 4))
-    d = rng.uniform(-1, 1, (30, 8, 3))
+    a = rng.uniform(-1, 1, (30, 16, 4))
+    d = rng.uniform(-1, 1, (30, 16, 3))
     key = jax.random.PRNGKey(5)
     q1, o1, r1 = _native_rollout(env1, key, a, d)
     q2, o2, r2 = _native_rollout(env1, key, a, d)
-    q3, o3, r3 = _native_rollout(env2, key, a, d)  # 2 worker threads: same numbers
+    q3, o3, r3 = _native_rollout(env2, key, a, d)  # the calling thread + 1 worker: same numbers
+    q4, o4, r4 = _native_rollout(env4, key, a, d)  # the calling thread + 3 workers
     np.testing.assert_array_equal(o1, o2)
     np.testing.assert_array_equal(o1, o3)
     np.testing.assert_array_equal(r1, r3)
+    np.testing.assert_array_equal(o1, o4)
+    np.testing.assert_array_equal(r1, r4)
     # a different key gives a different initial state; worm i of a batch = reset(split(key, n)[i])
     s_other = env1.reset_batch(jax.random.PRNGKey(6), 8)
     s_same = env1.reset_batch(key, 8)
