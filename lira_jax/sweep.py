@@ -102,6 +102,9 @@ def parse_args(argv=None):
     p.add_argument("--time-limit", type=float, default=None,
                    help="stop (after checkpointing) once this many seconds have passed; exit code 3; "
                         "continue with --resume")
+    p.add_argument("--eval-reserve", type=float, default=0.0,
+                   help="with --time-limit: evaluate only if at least this many seconds are left when training "
+                        "ends, else stop with exit code 3 and evaluate on --resume (default 0)")
     p.add_argument("--tensorboard", action="store_true",
                    help="also write TensorBoard scalars to OUT/<task>/<group>/tensorboard (needs tensorboardX: "
                         "pip install 'lira_jax[tensorboard]')")
@@ -148,6 +151,8 @@ def validate(args) -> None:
             raise UsageError("--tensorboard needs the tensorboardX package: pip install 'lira_jax[tensorboard]'")
     if args.time_limit is not None and args.time_limit <= 0:
         raise UsageError(f"--time-limit {args.time_limit}: must be > 0 seconds")
+    if not args.eval_reserve >= 0:
+        raise UsageError(f"--eval-reserve {args.eval_reserve}: must be >= 0 seconds")
     if args.seed_offset < 0:
         raise UsageError(f"--seed-offset {args.seed_offset}: must be >= 0")
     if args.seed < 0:
@@ -183,7 +188,7 @@ def resolve(args) -> dict:
             "eval_backend": args.eval_backend, "out": args.out,
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
             "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
-            "threads": args.threads}
+            "threads": args.threads, "eval_reserve": args.eval_reserve}
 
 
 def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
@@ -294,6 +299,9 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                       "devices_used": 1 if mesh is None else int(mesh.devices.size)}
             eval_path = os.path.join(gdir, "eval.json")
             if do_eval and not (resume and os.path.exists(eval_path)):
+                if deadline is not None and deadline - time.perf_counter() < resolved.get("eval_reserve", 0.0):
+                    # training is complete and checkpointed; the evaluation runs on --resume
+                    raise train.TimeLimitReached(s.episodes)
                 t1 = time.perf_counter()
                 ev_collect = "host" if eval_b == "mujoco" else "jit"
                 evaluator = train.make_evaluator(agent, env_eval, s.episode_length, ev_collect, mesh=mesh)

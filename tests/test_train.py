@@ -229,6 +229,30 @@ def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path, cache_dir):
     assert len(inv) == 2 and all(r["wall_s"] > 0 for r in inv)
 
 
+def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path, cache_dir):
+    """With too little time left for --eval-reserve the finished run stops (exit 3) before evaluating;
+    --resume then evaluates without training again, and the results equal the uninterrupted run's."""
+    from lira_jax import sweep
+
+    ref_out, _ = reference_run
+    out = tmp_path / "reserve"
+    argv = SMOKE_ARGS + ["--out", str(out), "--episodes", str(EPISODES), "--time-limit", "3600",
+                         "--eval-reserve", "7200"]
+    with pytest.raises(SystemExit) as e:
+        sweep.main(argv)
+    assert e.value.code == 3
+    main = os.path.join(out, "tail3", "main")
+    assert len(_rows(out)) == EPISODES * 2 and not os.path.exists(os.path.join(main, "eval.json"))
+    _sweep(out, "--resume")
+    assert _rows(out) == _rows(ref_out)
+    with open(os.path.join(main, "eval.json")) as f, \
+            open(os.path.join(ref_out, "tail3", "main", "eval.json")) as g:
+        assert json.load(f)["returns"] == json.load(g)["returns"]
+    with pytest.raises(SystemExit) as e:
+        sweep.parse_args(SMOKE_ARGS + ["--eval-reserve", "-1"])
+    assert e.value.code == 2
+
+
 def test_report_merges_hosts_seed_ranges(tmp_path):
     """Two hosts' outputs (different --seed-offset) below one directory are merged by the report."""
     from lira_jax import report
