@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run the benchmark scripts of issues 2-5 on the current machine and put their JSON/Markdown in OUTDIR.
-#   bash scripts/run_benchmarks.sh OUTDIR [part]      part: train_step | mpc | env | episode | all (default)
+#   bash scripts/run_benchmarks.sh OUTDIR [part]      part: train_step | mpc | env | episode | policy | all (default)
 # On the GPU machine (see ../shared/device/README.md) run it after installing the carried wheels.
 set -u
 out=${1:?usage: run_benchmarks.sh OUTDIR [part]}
@@ -19,6 +19,10 @@ if [[ $part == all || $part == env ]]; then
   run $py scripts/bench_env.py --out "$out/bench_env_$plat.json" --md "$out/bench_env_$plat.md"
 fi
 if [[ $part == all || $part == episode ]]; then
-  run $py scripts/bench_episode.py --agents 1 36 --collect host jit --steps ${EPISODE_STEPS:-200} \
+  run $py scripts/bench_episode.py --agents 1 36 --collect host jit --steps ${EPISODE_STEPS:-500} \
       --fill 10000 --out "$out/bench_episode_$plat.json"
+fi
+if [[ $part == all || $part == policy ]]; then
+  run $py scripts/bench_policy.py --agents 1 36 --out "$out/bench_policy_$plat.json"
+  run $py scripts/bench_physics_gaps.py --out "$out/physics_gaps_$plat.json"
 fi
