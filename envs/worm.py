@@ -623,6 +623,14 @@ def _jnp():
 _STATS_CACHE: dict = {}
 
 
+def normalization(task: str = "tail3") -> dict:
+    """The sweep's fixed network normalization for ``task`` as ``lira.preset`` / ``LiRAConfig`` overrides
+    (``input_shift``, ``input_scale``, ``output_scale``) from :func:`data_statistics`."""
+    st = data_statistics(task)
+    return dict(input_shift=tuple(st["obs_mean"]), input_scale=tuple(st["obs_std"]),
+                output_scale=tuple(st["delta_std"]))
+
+
 def data_statistics(task: str = "tail3", *, worms: int = 16, steps: int = 300, seed: int = 0,
                     **options) -> dict:
     """Per-dimension statistics of the task's data under smooth random actions and nominal noise.

@@ -242,14 +242,13 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     device = jax.devices()[0]
     summary = {}
     for task in resolved["tasks"]:
-        native = {"nthread": resolved["threads"]} if resolved.get("threads") else {}
-        env = worm.make(task, train_b, **(native if train_b == "mujoco" else {}))
-        env_eval = env if eval_b == train_b else worm.make(task, eval_b, **(native if eval_b == "mujoco" else {}))
-        overrides = {}
-        if resolved.get("normalize", True):
-            st = worm.data_statistics(task)
-            overrides = dict(input_shift=tuple(st["obs_mean"]), input_scale=tuple(st["obs_std"]),
-                             output_scale=tuple(st["delta_std"]))
+        def make_env(backend):
+            threads = resolved.get("threads")
+            return worm.make(task, backend, **({"nthread": threads} if threads and backend == "mujoco" else {}))
+
+        env = make_env(train_b)
+        env_eval = env if eval_b == train_b else make_env(eval_b)
+        overrides = worm.normalization(task) if resolved.get("normalize", True) else {}
         groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size,
                            **overrides)
         task_dir = os.path.join(out, task)

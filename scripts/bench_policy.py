@@ -29,9 +29,7 @@ def build(agents: int, unroll: bool, candidates: int):
     from lira_jax import lira, mpc, train
 
     env = worm.make("tail3", "mujoco")
-    st = worm.data_statistics("tail3")
-    ov = dict(input_shift=tuple(st["obs_mean"]), input_scale=tuple(st["obs_std"]),
-              output_scale=tuple(st["delta_std"]))
+    ov = worm.normalization("tail3")
     conds = ["nominal", "full", "proposal"]
     cfgs = [lira.preset(conds[i % 3], env.obs_size, env.action_size, env.disturbance_size, **ov)
             for i in range(agents)]
@@ -58,6 +56,8 @@ def time_case(fn, args_fn, calls):
 
 
 def bench(agents: int, calls: int, candidates: int):
+    import functools
+
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -73,8 +73,6 @@ def bench(agents: int, calls: int, candidates: int):
         act = jax.jit(lambda p, h, pl, o, t: policy(p, h, pl, o, key, t)[1:])
 
         def plan_one(p, h, pl, o, k):
-            import functools
-
             from lira_jax.model import mean_rollout_return
             fn = functools.partial(mean_rollout_return, ag.learner.model, p["model"], o, unroll=unroll)
             return ag.planner.solve(pl, fn, k)[0][0]

@@ -48,11 +48,7 @@ def fit(env, data, normalize: bool, steps: int, seed=0, report_every=5000):
     from lira_jax import lira
     from lira_jax import model as M
 
-    over = {}
-    if normalize:
-        st = worm.data_statistics(env.task)
-        over = dict(input_shift=tuple(st["obs_mean"]), input_scale=tuple(st["obs_std"]),
-                    output_scale=tuple(st["delta_std"]))
+    over = worm.normalization(env.task) if normalize else {}
     L = lira.learner(lira.preset("nominal", env.obs_size, env.action_size, env.disturbance_size, **over))
     rng = np.random.default_rng(seed)
     n = len(data["s"])
