@@ -12,7 +12,8 @@ Two backends share one ``mujoco.MjModel`` (same options, so they agree):
 * ``backend="mjx"``: pure-JAX ``reset(key) -> WormState`` / ``step(state, action, disturbance)`` for one
   worm (vmap them over thousands and run them in ``lax.scan``), plus jitted ``reset_batch`` /
   ``step_batch`` conveniences.
-* ``backend="mujoco"``: native MuJoCo on the host. ``reset_batch(key, n)`` / ``step_batch(state,
+* ``backend="mujoco"``: native MuJoCo on the host. ``reset_batch(key, n)`` (one key, split into n, or an
+  [n] key array: one per worm) / ``step_batch(state,
   actions, disturbances)`` on numpy arrays; the state holds ``mujoco.MjData`` objects that are
   **advanced in place** (the returned state shares them with the one passed in). ``reset`` / ``step``
   are the single-worm versions.
@@ -315,8 +316,14 @@ def initial_joint_noise(key, config: WormConfig):
 
 
 def _batch_keys(key, n: int):
+    """``n`` keys for ``reset_batch``: ``split(key, n)`` for one key, or the given ``[n]`` key array itself
+    (one key per worm, e.g. per agent of a training group)."""
     import jax
 
+    if getattr(key, "ndim", 0) == 1 and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape[0] != n:
+            raise ValueError(f"reset_batch: {key.shape[0]} keys for n = {n} worms")
+        return key
     return jax.random.split(key, n)
 
 

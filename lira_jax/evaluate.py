@@ -103,11 +103,13 @@ def test_disturbances(key: jax.Array, trials: int, steps: int, dim: int, sigma0:
     return out
 
 
-def evaluate_models(evaluate_fn, params, hyper, disturbances: dict, key, progress=None) -> dict:
+def evaluate_models(evaluate_fn, params, hyper, disturbances: dict, keys, progress=None) -> dict:
     """Returns ``{name: [A, trials]}`` of episode returns for every model (A agents) and test disturbance.
 
     ``evaluate_fn`` is ``lira_jax.train.make_evaluator(...)``; all trials of all disturbances and models
-    run as one batch of A × (names × trials) episodes.
+    run as one batch of A × (names × trials) episodes. ``keys`` [A]: one key per model; its episodes use
+    ``split(keys[i], names × trials)`` (initial states and planner samples), so a model's test returns do
+    not depend on the other models of the batch.
     """
     import numpy as np
 
@@ -115,7 +117,10 @@ def evaluate_models(evaluate_fn, params, hyper, disturbances: dict, key, progres
     a = jax.tree.leaves(hyper)[0].shape[0]
     seq = np.concatenate([np.asarray(disturbances[n]) for n in names], axis=0)  # [names*trials, T, k]
     batch = np.broadcast_to(seq[None], (a,) + seq.shape)
-    returns = evaluate_fn(params, hyper, batch, key, progress)  # [A, names*trials]
+    if tuple(keys.shape) != (a,):
+        raise ValueError(f"evaluate_models: keys of shape {tuple(keys.shape)}, expected one per model ({a},)")
+    episode_keys = jax.vmap(lambda k: jax.random.split(k, seq.shape[0]))(keys)  # [A, names*trials]
+    returns = evaluate_fn(params, hyper, batch, episode_keys, progress)  # [A, names*trials]
     trials = seq.shape[0] // len(names)
     return {n: returns[:, i * trials:(i + 1) * trials] for i, n in enumerate(names)}
 

@@ -191,6 +191,29 @@ def resolve(args) -> dict:
             "threads": args.threads, "eval_reserve": args.eval_reserve}
 
 
+def agent_keys(seed: int, labels):
+    """Per-agent keys from each agent's label alone: ``(init [A], train [A], evaluation [A])``.
+
+    ``init`` (initial parameters) is ``fold_in(key(seed), s)`` for seed index s; ``train`` (the episodes'
+    randomness) and ``evaluation`` (the test episodes' initial states and planner samples) fold the task,
+    the condition and the seed index into ``key(seed + 1)``. So an agent trains and tests the same whether
+    it runs alone, in a group with other conditions, or as part of another host's seed range (``--seed-offset``).
+    """
+    import jax
+
+    from lira_jax.lira import CONDITIONS
+
+    init, train_k, eval_k = [], [], []
+    for lab in labels:
+        init.append(jax.random.fold_in(jax.random.key(seed), lab["seed"]))
+        k = jax.random.fold_in(jax.random.key(seed + 1), TASKS.index(lab["task"]))
+        k = jax.random.fold_in(jax.random.fold_in(k, CONDITIONS.index(lab["condition"])), lab["seed"])
+        train_k.append(jax.random.fold_in(k, 0))
+        eval_k.append(jax.random.fold_in(k, 1))
+    stack = jax.numpy.stack
+    return stack(init), stack(train_k), stack(eval_k)
+
+
 def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
     """Conditions grouped by program structure: ``{group_name: [(condition, LiRAConfig), ...]}``."""
     from lira_jax import lira
@@ -254,13 +277,13 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
         task_dir = os.path.join(out, task)
         for gname, members in groups.items():
             gdir = os.path.join(task_dir, gname)
-            labels, hypers, init_keys = [], [], []
+            labels, hypers = [], []
             for c, cfg in members:
                 offset = resolved.get("seed_offset", 0)
                 for seed in range(offset, offset + s.seeds):
                     labels.append({"task": task, "condition": c, "seed": seed})
                     hypers.append(cfg.hyper())
-                    init_keys.append(jax.random.fold_in(jax.random.key(resolved["seed"]), seed))
+            init_keys, run_keys, eval_keys = agent_keys(resolved["seed"], labels)
             agent = agent_lib.make(members[0][1], mpc_cfg)
             local = jax.local_devices()
             want = len(local) if resolved.get("devices", "all") == "all" else int(resolved["devices"])
@@ -277,14 +300,11 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                   "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
                             if k not in ("episodes", "checkpoint_every", "buffer_capacity")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"]}
-            run_key = jax.random.fold_in(jax.random.key(resolved["seed"] + 1), TASKS.index(task))
-            if resolved.get("seed_offset", 0):
-                run_key = jax.random.fold_in(run_key, resolved["seed_offset"])
             t0 = time.perf_counter()
             try:
                 state, history = train.run_group(
                     trainer, labels=labels, hypers=lira.stack_hypers(hypers),
-                    init_keys=jax.numpy.stack(init_keys), run_key=run_key, run_dir=gdir, config=fp,
+                    init_keys=init_keys, run_keys=run_keys, run_dir=gdir, config=fp,
                     resume=resume, progress=progress, desc=f"{task}/{gname} ({len(labels)} agents)",
                     deadline=deadline, tensorboard=resolved.get("tensorboard", False))
             finally:  # one line per invocation: the wall time of a run resumed across jobs adds up
@@ -307,8 +327,7 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                 dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
                                                    s.episode_length, env.disturbance_size)
                 returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
-                                                   state.agents.lira.hyper, dists,
-                                                   jax.random.key(resolved["seed"] + 3))
+                                                   state.agents.lira.hyper, dists, eval_keys)
                 timing["eval_wall_s"] = time.perf_counter() - t1
                 train.write_json_atomic(eval_path, {
                     "labels": labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},

@@ -83,11 +83,21 @@ class GroupState:
 # --------------------------------------------------------------------------------------------------
 # Policy functions shared by both drivers
 # --------------------------------------------------------------------------------------------------
-def _train_policy(agent: agent_lib.Agent, explore: bool):
-    """(params, hyper, planner, obs [A, O], key, t) -> (planner, action [A, a], d [A, k]), one key per agent."""
+def _fold_in(keys, data):
+    """``jax.random.fold_in`` of every key of a key array (any shape) with the same ``data``."""
+    flat = keys.reshape(-1)
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(flat, data).reshape(keys.shape)
 
-    def policy(params, hyper, planner, obs, key, t):
-        keys = jax.random.split(jax.random.fold_in(key, t), obs.shape[0])
+
+def _train_policy(agent: agent_lib.Agent, explore: bool):
+    """(params, hyper, planner, obs [A, O], keys [A], t) -> (planner, action [A, a], d [A, k]).
+
+    Agent i's randomness at step t is ``fold_in(keys[i], t)``: it depends on its own key only, never on
+    which other agents share the program.
+    """
+
+    def policy(params, hyper, planner, obs, keys, t):
+        keys = _fold_in(keys, t)
         out = jax.vmap(agent.act, in_axes=(0, 0, 0, 0, 0, None))(params, hyper, planner, obs, keys, explore)
         return out.planner, out.action, out.disturbance
 
@@ -95,16 +105,15 @@ def _train_policy(agent: agent_lib.Agent, explore: bool):
 
 
 def _eval_policy(agent: agent_lib.Agent):
-    """Policy for E episodes per agent without exploration: obs [A, E, O]; disturbance is ignored."""
+    """Policy for E episodes per agent without exploration: obs [A, E, O], keys [A, E]; disturbance is
+    ignored."""
 
     def per_agent(params, hyper, planner, obs, keys):
         out = jax.vmap(agent.act, in_axes=(None, None, 0, 0, 0, None))(params, hyper, planner, obs, keys, False)
         return out.planner, out.action
 
-    def policy(params, hyper, planner, obs, key, t):
-        a, e = obs.shape[:2]
-        keys = jax.random.split(jax.random.fold_in(key, t), a * e).reshape(a, e)
-        return jax.vmap(per_agent)(params, hyper, planner, obs, keys)
+    def policy(params, hyper, planner, obs, keys, t):
+        return jax.vmap(per_agent)(params, hyper, planner, obs, _fold_in(keys, t))
 
     return policy
 
@@ -127,25 +136,35 @@ class Rollout(NamedTuple):
     env_s: float = float("nan")
 
 
-def rollout_host(env, step_fn: Callable, carry, key, batch_shape, steps: int,
+def _check_keys(keys, batch_shape):
+    if not (hasattr(keys, "dtype") and jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key)):
+        raise ValueError(f"keys: expected a typed PRNG key array (jax.random.key) of shape {tuple(batch_shape)}, "
+                         f"got {type(keys).__name__} {getattr(keys, 'dtype', '')}")
+    if tuple(keys.shape) != tuple(batch_shape):
+        raise ValueError(f"keys: shape {tuple(keys.shape)}, expected one key per episode {tuple(batch_shape)}")
+
+
+def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
                  disturbances: Optional[np.ndarray] = None, progress: Optional[Callable] = None,
                  mesh=None) -> tuple:
-    """Native-MuJoCo driver: ``step_fn(carry, obs, key, t) -> (carry, action, d)`` is jitted; the env runs
-    on the host. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances)."""
+    """Native-MuJoCo driver: ``step_fn(carry, obs, keys, t) -> (carry, action, d)`` is jitted; the env runs
+    on the host. ``keys`` (shape ``batch_shape``): one key per episode, for its initial state and its
+    policy. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances)."""
     b = int(np.prod(batch_shape))
-    env_state = env.reset_batch(key, b)
+    _check_keys(keys, batch_shape)
+    env_state = env.reset_batch(_fold_in(keys, 0).reshape(b), b)
     obs = np.zeros((steps + 1, b, env.obs_size), np.float32)
     act = np.zeros((steps, b, env.action_size), np.float32)
     dist = np.zeros((steps, b, env.disturbance_size), np.float32)
     rew = np.zeros((steps, b), np.float32)
     obs[0] = env_state.obs
-    policy_key = jax.random.fold_in(key, 1)
+    policy_keys = shard_agents(_fold_in(keys, 1), mesh) if mesh is not None else _fold_in(keys, 1)
     policy_s = env_s = 0.0
     for t in range(steps):
         t0 = time.perf_counter()
         o = obs[t].reshape(tuple(batch_shape) + (env.obs_size,))
         o = shard_agents(o, mesh) if mesh is not None else jnp.asarray(o)
-        carry, a, d = step_fn(carry, o, policy_key, t)
+        carry, a, d = step_fn(carry, o, policy_keys, t)
         a, d = jax.device_get((a, d))  # one synchronisation for both
         a = a.reshape(b, -1)
         d = d.reshape(b, -1) if disturbances is None else disturbances[:, t]
@@ -160,17 +179,19 @@ def rollout_host(env, step_fn: Callable, carry, key, batch_shape, steps: int,
     return carry, Rollout(obs, act, np.clip(dist, -1.0, 1.0), rew, policy_s, env_s)
 
 
-def rollout_jit(env, step_fn: Callable, carry, key, batch_shape, steps: int, disturbances=None):
-    """MJX driver: the whole episode in one ``lax.scan`` (call it inside ``jax.jit``)."""
+def rollout_jit(env, step_fn: Callable, carry, keys, batch_shape, steps: int, disturbances=None):
+    """MJX driver: the whole episode in one ``lax.scan`` (call it inside ``jax.jit``); ``keys`` as in
+    :func:`rollout_host`."""
     b = int(np.prod(batch_shape))
-    env_state = env.reset_batch(key, b)
-    policy_key = jax.random.fold_in(key, 1)
+    _check_keys(keys, batch_shape)
+    env_state = env.reset_batch(_fold_in(keys, 0).reshape(b), b)
+    policy_keys = _fold_in(keys, 1)
     step_env = jax.vmap(env.step)
 
     def body(c, t):
         carry, es = c
         o = es.obs.reshape(tuple(batch_shape) + (env.obs_size,))
-        carry, a, d = step_fn(carry, o, policy_key, t)
+        carry, a, d = step_fn(carry, o, policy_keys, t)
         a = a.reshape(b, -1)
         d = d.reshape(b, -1) if disturbances is None else disturbances[:, t]
         es2 = step_env(es, a, d)
@@ -189,8 +210,8 @@ class Trainer(NamedTuple):
     env: Any
     config: TrainConfig
     init: Callable  # (keys [A], hypers [A]) -> GroupState
-    collect: Callable  # (state, key, progress=None) -> (state with the episode stored, Rollout)
-    learn: Callable  # (state, key) -> (state, metrics {name: [A]})
+    collect: Callable  # (state, keys [A], progress=None) -> (state with the episode stored, Rollout)
+    learn: Callable  # (state, keys [A]) -> (state, metrics {name: [A]})
 
 
 def agent_mesh(num_agents: int, devices=None):
@@ -257,22 +278,22 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
             planner, a, d = _policy_host(params, hyper, planner, obs, key, t)
             return (params, hyper, planner), a, d
 
-        def rollout(params, hyper, key, progress):
+        def rollout(params, hyper, keys, progress):
             a = jax.tree.leaves(hyper)[0].shape[0]
             planner = shard_agents(_planner_init(agent, (a,)), mesh)
-            carry, ro = rollout_host(env, step_host, (params, hyper, planner), key, (a,),
+            carry, ro = rollout_host(env, step_host, (params, hyper, planner), keys, (a,),
                                      config.episode_length, progress=progress, mesh=mesh)
             return carry[2], ro
     else:
         @jax.jit
-        def _rollout_jit(params, hyper, key):
+        def _rollout_jit(params, hyper, keys):
             a = jax.tree.leaves(hyper)[0].shape[0]
-            carry, ro = rollout_jit(env, step_fn, (params, hyper, _planner_init(agent, (a,))), key, (a,),
+            carry, ro = rollout_jit(env, step_fn, (params, hyper, _planner_init(agent, (a,))), keys, (a,),
                                     config.episode_length)
             return carry[2], ro
 
-        def rollout(params, hyper, key, progress):
-            return _rollout_jit(params, hyper, key)
+        def rollout(params, hyper, keys, progress):
+            return _rollout_jit(params, hyper, shard_agents(keys, mesh))
 
     @jax.jit
     def store(buffers, obs, action, disturbance, reward):
@@ -302,10 +323,11 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
                   for n in sorted({config.replay_chunk, small})}
     permute = jax.jit(jax.vmap(buffer_lib.epoch_permutation))
 
-    def learn(state: GroupState, key):
+    def learn(state: GroupState, keys):
         a = state.agents.planner.mean.shape[0]
+        _check_keys(keys, (a,))
         size = int(jax.device_get(state.buffers.size[0]))
-        perm = permute(shard_agents(jax.random.split(key, a), mesh), state.buffers)
+        perm = permute(shard_agents(keys, mesh), state.buffers)
         nb = buffer_lib.num_minibatches(size, config.batch_size)
         lira_state = state.agents.lira
         total = {k: np.zeros(a) for k in _metric_keys()}
@@ -323,9 +345,10 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
         metrics["train_steps"] = count
         return state.replace(agents=state.agents.replace(lira=lira_state)), metrics
 
-    def collect(state: GroupState, key, progress=None):
-        """One episode per agent; the transitions are appended to each agent's buffer."""
-        planner, ro = rollout(state.agents.lira.params, state.agents.lira.hyper, key, progress)
+    def collect(state: GroupState, keys, progress=None):
+        """One episode per agent (agent i's randomness from ``keys[i]`` only); the transitions are appended
+        to each agent's buffer."""
+        planner, ro = rollout(state.agents.lira.params, state.agents.lira.hyper, keys, progress)
         buffers = store(state.buffers, ro.obs, ro.action, ro.disturbance, ro.reward)
         return state.replace(agents=state.agents.replace(planner=planner), buffers=buffers), ro
 
@@ -347,7 +370,8 @@ def episode_stats(ro: Rollout) -> dict:
 # Evaluation episodes (used by lira_jax.evaluate)
 # --------------------------------------------------------------------------------------------------
 def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: str, mesh=None):
-    """``evaluate(params, hyper, disturbances [A, E, T, k], key) -> returns [A, E]`` without exploration.
+    """``evaluate(params, hyper, disturbances [A, E, T, k], keys [A, E]) -> returns [A, E]`` without
+    exploration; episode (i, j) draws its initial state and planner samples from ``keys[i, j]`` only.
 
     host: native MuJoCo with a jitted policy per step; jit: one MJX ``lax.scan`` for all A × E episodes.
     """
@@ -361,24 +385,24 @@ def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: st
     if collect == "host":
         step_host = jax.jit(step_fn)
 
-        def evaluate(params, hyper, disturbances, key, progress=None):
+        def evaluate(params, hyper, disturbances, keys, progress=None):
             a, e = disturbances.shape[:2]
             carry = (params, hyper, shard_agents(_planner_init(agent, (a, e)), mesh))
             flat = np.asarray(disturbances).reshape(a * e, episode_length, -1)
-            _, ro = rollout_host(env, step_host, carry, key, (a, e), episode_length, disturbances=flat,
+            _, ro = rollout_host(env, step_host, carry, keys, (a, e), episode_length, disturbances=flat,
                                  progress=progress, mesh=mesh)
             return np.asarray(ro.reward).sum(0).reshape(a, e)
     else:
         @jax.jit
-        def _eval_jit(params, hyper, disturbances, key):
+        def _eval_jit(params, hyper, disturbances, keys):
             a, e = disturbances.shape[:2]
             carry = (params, hyper, _planner_init(agent, (a, e)))
             flat = disturbances.reshape(a * e, episode_length, -1)
-            _, ro = rollout_jit(env, step_fn, carry, key, (a, e), episode_length, disturbances=flat)
+            _, ro = rollout_jit(env, step_fn, carry, keys, (a, e), episode_length, disturbances=flat)
             return ro.reward.sum(0).reshape(a, e)
 
-        def evaluate(params, hyper, disturbances, key, progress=None):
-            return np.asarray(_eval_jit(params, hyper, shard_agents(jnp.asarray(disturbances), mesh), key))
+        def evaluate(params, hyper, disturbances, keys, progress=None):
+            return np.asarray(_eval_jit(params, hyper, *shard_agents((jnp.asarray(disturbances), keys), mesh)))
 
     return evaluate
 
@@ -449,15 +473,17 @@ class TimeLimitReached(Exception):
         self.episode = episode
 
 
-def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, run_key, run_dir: str,
+def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, run_keys, run_dir: str,
               config: dict, resume: bool = False, progress: bool = True, desc: str = "train",
               deadline: Optional[float] = None, tensorboard: bool = False):
     """Train one group for ``trainer.config.episodes`` episodes, writing ``run_dir/metrics.jsonl`` (one line
     per agent and episode) and orbax checkpoints in ``run_dir/checkpoints``; resume from the latest one.
 
-    ``labels[i]`` (e.g. task/condition/seed) is copied into every metrics row of agent i. Returns
-    ``(state, history)``. A resumed run produces the same numbers as an uninterrupted one: every random
-    number derives from ``run_key`` and the episode index, and the checkpoint holds the whole state.
+    ``labels[i]`` (e.g. task/condition/seed) is copied into every metrics row of agent i. ``run_keys`` [A]:
+    agent i's random numbers of episode ``ep`` (environment, planner, exploration, adversary, replay order)
+    derive from ``fold_in(run_keys[i], ep)`` alone, so an agent's run does not depend on the other agents of
+    its group (the sweep derives them from each agent's label: ``lira_jax.sweep.agent_keys``). Returns ``(state, history)``. A resumed run produces the same numbers
+    as an uninterrupted one: the checkpoint holds the whole state.
     """
     from lira_jax.checkpoint import RunCheckpointer
 
@@ -475,7 +501,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                                  "to continue it, or choose another --out directory")
         agents, buffers, saved_key, meta = ckpt.restore(latest, state.agents, state.buffers)
         if not np.array_equal(np.asarray(jax.random.key_data(saved_key)),
-                              np.asarray(jax.random.key_data(run_key))):
+                              np.asarray(jax.random.key_data(run_keys))):
             raise RuntimeError("checkpoint PRNG key differs from this run's key (same config fingerprint)")
         state = GroupState(agents=agents, buffers=buffers)
         history = meta["history"]
@@ -501,7 +527,8 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
         bar = tqdm(total=cfg.episodes, initial=start, desc=desc, unit="ep", dynamic_ncols=True)
     try:
         for ep in range(start, cfg.episodes):
-            k_collect, k_learn = jax.random.split(jax.random.fold_in(run_key, ep))
+            pair = jax.vmap(jax.random.split)(_fold_in(run_keys, ep))  # [A, 2]
+            k_collect, k_learn = pair[:, 0], pair[:, 1]
             t0 = time.perf_counter()
             state, ro = trainer.collect(state, k_collect)
             stats = episode_stats(ro)
@@ -529,7 +556,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                 writer.flush()
             out_of_time = deadline is not None and time.perf_counter() > deadline
             if (ep + 1) % cfg.checkpoint_every == 0 or ep + 1 == cfg.episodes or out_of_time:
-                ckpt.save(ep + 1, state.agents, state.buffers, run_key, history)
+                ckpt.save(ep + 1, state.agents, state.buffers, run_keys, history)
             if out_of_time and ep + 1 < cfg.episodes:
                 raise TimeLimitReached(ep + 1)
             if bar is not None:

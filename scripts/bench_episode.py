@@ -38,19 +38,19 @@ def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, tas
                                                         collect=collect, replay_chunk=64))
     st = tr.init(jax.random.split(jax.random.key(0), agents), lira.stack_hypers([c.hyper() for c in cfgs]))
     t0 = time.perf_counter()
-    st, _ = tr.collect(st, jax.random.key(1))
+    st, _ = tr.collect(st, jax.random.split(jax.random.key(1), agents))
     warm_collect = time.perf_counter() - t0
     t0 = time.perf_counter()
-    st, ro = tr.collect(st, jax.random.key(2))
+    st, ro = tr.collect(st, jax.random.split(jax.random.key(2), agents))
     collect_s = time.perf_counter() - t0
     # fill the buffers to `fill` rows with copies of the collected episode (learning cost depends on size only)
     while int(st.buffers.size[0]) < fill:
         st = st.replace(buffers=_store_again(st.buffers, ro))
     t0 = time.perf_counter()
-    st, m = tr.learn(st, jax.random.key(3))
+    st, m = tr.learn(st, jax.random.split(jax.random.key(3), agents))
     warm_learn = time.perf_counter() - t0
     t0 = time.perf_counter()
-    st, m = tr.learn(st, jax.random.key(4))
+    st, m = tr.learn(st, jax.random.split(jax.random.key(4), agents))
     learn_s = time.perf_counter() - t0
     n_steps = float(np.mean(m["train_steps"]))
     return dict(agents=agents, collect=collect, steps=steps, buffer_rows=int(st.buffers.size[0]),

@@ -68,7 +68,7 @@ def bench(agents: int, calls: int, candidates: int):
         params, hyper, planner = state.lira.params, state.lira.hyper, state.planner
         obs = np.asarray(env.reset_batch(jax.random.key(1), agents).obs, np.float32)
         policy = train._train_policy(ag, True)
-        key = jax.random.key(2)
+        key = jax.random.split(jax.random.key(2), agents)
 
         act = jax.jit(lambda p, h, pl, o, t: policy(p, h, pl, o, key, t)[1:])
 
@@ -78,9 +78,9 @@ def bench(agents: int, calls: int, candidates: int):
             return ag.planner.solve(pl, fn, k)[0][0]
 
         plan = jax.jit(lambda p, h, pl, o, t: jax.vmap(plan_one)(
-            p, h, pl, o, jax.random.split(jax.random.fold_in(key, t), agents)))
+            p, h, pl, o, jax.random.split(jax.random.fold_in(key[0], t), agents)))
         disturb = jax.jit(lambda p, h, pl, o, t: jax.vmap(ag.learner.disturb)(
-            p, h, o, jax.random.split(jax.random.fold_in(key, t), agents)))
+            p, h, o, jax.random.split(jax.random.fold_in(key[0], t), agents)))
         cases = {"act": act, "plan": plan}
         if not unroll:
             cases["disturb"] = disturb

@@ -97,7 +97,7 @@ def main():
     params, hyper, planner = state.lira.params, state.lira.hyper, state.planner
     obs = jnp.asarray(np.asarray(env.reset_batch(jax.random.key(1), args.agents).obs, np.float32))
     policy = train._train_policy(ag, True)
-    key = jax.random.key(2)
+    key = jax.random.split(jax.random.key(2), args.agents)
     act = jax.jit(lambda p, h, pl, o, t: policy(p, h, pl, o, key, t)[1:])
     compiled = act.lower(params, hyper, planner, obs, 0).compile()
     counts = hlo_counts(compiled.as_text())

@@ -154,6 +154,32 @@ def test_extend_a_finished_run(reference_run, tmp_path, cache_dir):
     assert all(r["train_steps"] == math.ceil(16 * (EPISODES + 1) / 32) for r in rows[2 * EPISODES:])
 
 
+def test_an_agent_trains_and_tests_the_same_alone_as_in_its_group(reference_run, tmp_path, cache_dir):
+    """Every random number of an agent derives from its own label (task, condition, seed): proposal run
+    alone draws the same initial states, planner samples, exploration, disturbances and replay order as in
+    the nominal+proposal group, so its numbers agree to float rounding (XLA's arithmetic differs in the last
+    bits between batch sizes, and a 3-episode closed loop amplifies that to ~1e-5). Before, the agents'
+    keys were split by position in the group, and the same agent alone was a different random run. This is
+    what lets a group be split over several programs, hosts or sessions."""
+    ref_out, _ = reference_run
+    out = tmp_path / "alone"
+    _sweep(out, "--conditions", "proposal", "--no-report")
+    alone = _rows(out)
+    group = [r for r in _rows(ref_out) if r["condition"] == "proposal"]
+    assert {r["condition"] for r in alone} == {"proposal"} and len(alone) == len(group) == EPISODES
+    for a, g in zip(alone, group):
+        assert {k: v for k, v in a.items() if not isinstance(v, float)} == \
+            {k: v for k, v in g.items() if not isinstance(v, float) and k != "agent"} | {"agent": 0}
+        for k in ("score", "dscale", "loss", "l_m", "l_a", "gap", "lambda", "kl"):
+            assert a[k] == pytest.approx(g[k], rel=1e-3, abs=1e-4), (k, a["episode"])
+    with open(os.path.join(out, "tail3", "main", "eval.json")) as f, \
+            open(os.path.join(ref_out, "tail3", "main", "eval.json")) as g:
+        ev_alone, ev_group = json.load(f), json.load(g)
+    i = [lab["condition"] for lab in ev_group["labels"]].index("proposal")
+    for name, r in ev_alone["returns"].items():
+        np.testing.assert_allclose(r, [ev_group["returns"][name][i]], rtol=1e-3, atol=1e-3)
+
+
 @pytest.mark.slow
 def test_kill_then_resume(reference_run, tmp_path, cache_dir):
     """SIGKILL a sweep mid-run: the metrics file parses line by line; --resume completes the run and
