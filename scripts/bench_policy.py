@@ -55,7 +55,7 @@ def time_case(fn, args_fn, calls):
     return float(np.median(ts) * 1e3), float(np.percentile(ts, 99) * 1e3), out
 
 
-def bench(agents: int, calls: int, candidates: int):
+def bench(agents: int, calls: int, candidates: int, loops=(False, True), cases=("act", "plan", "disturb")):
     import functools
 
     import jax
@@ -63,7 +63,7 @@ def bench(agents: int, calls: int, candidates: int):
     import numpy as np
 
     rows, actions = [], {}
-    for unroll in (False, True):
+    for unroll in loops:
         env, ag, state, train = build(agents, unroll, candidates)
         params, hyper, planner = state.lira.params, state.lira.hyper, state.planner
         obs = np.asarray(env.reset_batch(jax.random.key(1), agents).obs, np.float32)
@@ -81,18 +81,20 @@ def bench(agents: int, calls: int, candidates: int):
             p, h, pl, o, jax.random.split(jax.random.fold_in(key[0], t), agents)))
         disturb = jax.jit(lambda p, h, pl, o, t: jax.vmap(ag.learner.disturb)(
             p, h, o, jax.random.split(jax.random.fold_in(key[0], t), agents)))
-        cases = {"act": act, "plan": plan}
-        if not unroll:
-            cases["disturb"] = disturb
-        for name, fn in cases.items():
+        fns = {"act": act, "plan": plan}
+        if not unroll or len(loops) == 1:
+            fns["disturb"] = disturb
+        for name, fn in fns.items():
+            if name not in cases:
+                continue
             med, p99, out = time_case(fn, lambda t: (params, hyper, planner, jnp.asarray(obs), t), calls)
             rows.append(dict(agents=agents, case=name, unroll=unroll, median_ms=med, p99_ms=p99))
             print(json.dumps(rows[-1]), flush=True)
             if name == "act":
                 actions[unroll] = np.asarray(out[0])
-    diff = float(np.max(np.abs(actions[True] - actions[False])))
+    diff = float(np.max(np.abs(actions[True] - actions[False]))) if len(actions) == 2 else float("nan")
     print(f"agents {agents}: max |action(unrolled) - action(looped)| = {diff:.3g}", flush=True)
-    return rows, diff
+    return rows, diff, actions
 
 
 def main():
@@ -100,18 +102,31 @@ def main():
     ap.add_argument("--agents", type=int, nargs="+", default=[1, 36])
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--candidates", type=int, default=1024)
-    ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
+    ap.add_argument("--precision", default="highest",
+                    help="jax_default_matmul_precision: default, high, highest, or a dot algorithm preset such as "
+                         "TF32_TF32_F32_X3 (GPU)")
+    ap.add_argument("--loops", default="both", choices=["both", "looped", "unrolled"])
+    ap.add_argument("--cases", default="act,plan,disturb")
+    ap.add_argument("--save-actions", default=None, help="write the executed actions (npz) to compare precisions")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    loops = {"both": (False, True), "looped": (False,), "unrolled": (True,)}[args.loops]
+    cases = tuple(args.cases.split(","))
+    if not set(cases) <= {"act", "plan", "disturb"}:
+        ap.error(f"--cases {args.cases}: allowed act, plan, disturb")
     import jax
 
     jax.config.update("jax_default_matmul_precision", args.precision)
     dev = jax.devices()[0]
-    rows, diffs = [], {}
+    rows, diffs, saved = [], {}, {}
     for a in args.agents:
-        r, d = bench(a, args.calls, args.candidates)
+        r, d, acts = bench(a, args.calls, args.candidates, loops, cases)
         rows += r
         diffs[a] = d
+        saved.update({f"agents{a}_{'unrolled' if u else 'looped'}": x for u, x in acts.items()})
+    if args.save_actions:
+        import numpy as np
+        np.savez(args.save_actions, **saved)
     out = args.out or f"results/bench_policy_{dev.platform}.json"
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
