@@ -44,7 +44,15 @@ class Agent(NamedTuple):
     reset_planner: Callable  # (state) -> state with the planner back at N(0, I)
 
 
-def make(lira_config: lira.LiRAConfig, mpc_config: mpc.AccelMPPIConfig = mpc.AccelMPPIConfig()) -> Agent:
+def make(lira_config: lira.LiRAConfig, mpc_config: mpc.AccelMPPIConfig = mpc.AccelMPPIConfig(),
+         rollout: str = "xla") -> Agent:
+    """``rollout``: how the planner's returns are computed — ``"xla"`` (``model.mean_rollout_return``, the
+    default), ``"pallas"`` (the same rollout fused into one GPU kernel, ``lira_jax.kernels``; experimental)
+    or ``"pallas-interpret"`` (that kernel through the Pallas interpreter, for tests on a CPU)."""
+    from lira_jax import kernels
+
+    if rollout not in kernels.ROLLOUTS:
+        raise ValueError(f"rollout={rollout!r} is invalid: allowed {kernels.ROLLOUTS}")
     learner = lira.learner(lira_config)
     planner = mpc.accel_mppi(mpc_config, lira_config.action_dim)
     model = learner.model
@@ -56,8 +64,12 @@ def make(lira_config: lira.LiRAConfig, mpc_config: mpc.AccelMPPIConfig = mpc.Acc
     def act(params, hyper, planner_state, obs, key, explore) -> StepOut:
         """One control step from explicit pieces of the state (cheap to pass through jit each step)."""
         k_plan, k_noise, k_dist = jax.random.split(key, 3)
-        returns_fn = functools.partial(mean_rollout_return, model, params["model"], obs,
-                                       unroll=mpc_config.unroll)
+        if rollout == "xla":
+            returns_fn = functools.partial(mean_rollout_return, model, params["model"], obs,
+                                           unroll=mpc_config.unroll)
+        else:
+            returns_fn = functools.partial(kernels.mean_rollout_return, model, params["model"], obs,
+                                           interpret=rollout == "pallas-interpret")
         plan, planner_state, info = planner.solve(planner_state, returns_fn, k_plan)
         noise = info.scale[0] * jax.random.normal(k_noise, plan[0].shape)
         action = jnp.clip(plan[0] + jnp.where(explore, noise, 0.0), lo, hi)

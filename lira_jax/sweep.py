@@ -96,6 +96,10 @@ def parse_args(argv=None):
                         "(the largest number that divides the group's agent count is used)")
     p.add_argument("--matmul-precision", default="highest", choices=["default", "high", "highest"],
                    help="jax_default_matmul_precision (default highest: full float32, also on GPUs)")
+    p.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"],
+                   help="the planner's model rollout: 'xla' (default), 'pallas' (one fused GPU kernel per planner "
+                        "iteration, lira_jax.kernels; experimental, GPU only), 'pallas-interpret' (that kernel "
+                        "through the Pallas interpreter: slow, for checks on a CPU)")
     p.add_argument("--no-normalize", action="store_true",
                    help="feed raw states to the networks (the paper; default: fixed per-dimension data "
                         "statistics normalize inputs and outputs, docs/deviations.md)")
@@ -157,6 +161,12 @@ def validate(args) -> None:
         raise UsageError(f"--seed-offset {args.seed_offset}: must be >= 0")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.rollout == "pallas":
+        import jax
+
+        if jax.default_backend() != "gpu":
+            raise UsageError(f"--rollout pallas needs a GPU (a Triton kernel); this JAX runs on "
+                             f"{jax.default_backend()}: use --rollout xla (or pallas-interpret to check the kernel)")
     if args.backend not in BACKENDS:
         raise UsageError(f"--backend {args.backend!r}: allowed {', '.join(BACKENDS)}")
     if args.eval_backend not in BACKENDS:
@@ -188,7 +198,7 @@ def resolve(args) -> dict:
             "eval_backend": args.eval_backend, "out": args.out,
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
             "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
-            "threads": args.threads, "eval_reserve": args.eval_reserve}
+            "threads": args.threads, "eval_reserve": args.eval_reserve, "rollout": args.rollout}
 
 
 def agent_keys(seed: int, labels):
@@ -284,7 +294,8 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                     labels.append({"task": task, "condition": c, "seed": seed})
                     hypers.append(cfg.hyper())
             init_keys, run_keys, eval_keys = agent_keys(resolved["seed"], labels)
-            agent = agent_lib.make(members[0][1], mpc_cfg)
+            rollout = resolved.get("rollout", "xla")
+            agent = agent_lib.make(members[0][1], mpc_cfg, rollout=rollout)
             local = jax.local_devices()
             want = len(local) if resolved.get("devices", "all") == "all" else int(resolved["devices"])
             if want > len(local):
@@ -299,7 +310,7 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                   # checkpoint interval may change on --resume: a run can be extended
                   "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
                             if k not in ("episodes", "checkpoint_every", "buffer_capacity")},
-                  "env": dataclasses.asdict(env.config), "seed": resolved["seed"]}
+                  "env": dataclasses.asdict(env.config), "seed": resolved["seed"], "rollout": rollout}
             t0 = time.perf_counter()
             try:
                 state, history = train.run_group(

@@ -21,7 +21,8 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None):
+def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None,
+          rollout: str = "xla"):
     import jax
     import numpy as np
 
@@ -32,7 +33,8 @@ def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, tas
     env = worm.make(task, "mujoco", nthread=threads) if collect == "host" else worm.make(task, "mjx")
     conds = ["nominal", "full", "proposal"]
     cfgs = [lira.preset(conds[i % 3], env.obs_size, env.action_size, env.disturbance_size) for i in range(agents)]
-    ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates))
+    # the sweep's planner (unrolled loops); the results/bench_episode_gpu*.md of 2026-12-13/14 used XLA loops
+    ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates, unroll=True), rollout=rollout)
     cap = max(fill, steps) + steps
     tr = train.make_trainer(ag, env, train.TrainConfig(episodes=1, episode_length=steps, buffer_capacity=cap,
                                                         collect=collect, replay_chunk=64))
@@ -83,6 +85,7 @@ def main():
     ap.add_argument("--task", default="tail3")
     ap.add_argument("--threads", type=int, default=None, help="native physics worker threads (host driver)")
     ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
+    ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"])
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     import jax
@@ -92,7 +95,7 @@ def main():
     rows = []
     for collect in args.collect:
         for a in args.agents:
-            r = bench(a, collect, args.steps, args.fill, args.candidates, args.task, args.threads)
+            r = bench(a, collect, args.steps, args.fill, args.candidates, args.task, args.threads, args.rollout)
             print(json.dumps(r), flush=True)
             rows.append(r)
     for collect in args.collect:
@@ -103,10 +106,11 @@ def main():
     out = args.out or f"results/bench_episode_{dev.platform}.json"
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
-                matmul_precision=args.precision, cpu_count=os.cpu_count())
+                matmul_precision=args.precision, cpu_count=os.cpu_count(), planner="unrolled", rollout=args.rollout)
     with open(out, "w") as f:
         json.dump(dict(info=info, rows=rows), f, indent=2)
-    md = [f"# One training episode ({info['device_kind']}, jax {info['jax']}, precision {args.precision})", "",
+    md = [f"# One training episode ({info['device_kind']}, jax {info['jax']}, precision {args.precision}, "
+          f"rollout {args.rollout})", "",
           f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
           f"over {args.fill} rows per agent in minibatches of 32.", "",
           "| driver | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "

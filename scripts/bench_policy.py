@@ -21,7 +21,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def build(agents: int, unroll: bool, candidates: int):
+def build(agents: int, unroll: bool, candidates: int, rollout: str = "xla"):
     import jax
 
     import envs.worm as worm
@@ -33,7 +33,7 @@ def build(agents: int, unroll: bool, candidates: int):
     conds = ["nominal", "full", "proposal"]
     cfgs = [lira.preset(conds[i % 3], env.obs_size, env.action_size, env.disturbance_size, **ov)
             for i in range(agents)]
-    ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates, unroll=unroll))
+    ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates, unroll=unroll), rollout=rollout)
     keys = jax.random.split(jax.random.key(0), agents)
     hyper = lira.stack_hypers([c.hyper() for c in cfgs])
     state = jax.jit(jax.vmap(ag.init))(keys, hyper)
@@ -55,7 +55,8 @@ def time_case(fn, args_fn, calls):
     return float(np.median(ts) * 1e3), float(np.percentile(ts, 99) * 1e3), out
 
 
-def bench(agents: int, calls: int, candidates: int, loops=(False, True), cases=("act", "plan", "disturb")):
+def bench(agents: int, calls: int, candidates: int, loops=(False, True), cases=("act", "plan", "disturb"),
+          rollout: str = "xla"):
     import functools
 
     import jax
@@ -64,7 +65,7 @@ def bench(agents: int, calls: int, candidates: int, loops=(False, True), cases=(
 
     rows, actions = [], {}
     for unroll in loops:
-        env, ag, state, train = build(agents, unroll, candidates)
+        env, ag, state, train = build(agents, unroll, candidates, rollout)
         params, hyper, planner = state.lira.params, state.lira.hyper, state.planner
         obs = np.asarray(env.reset_batch(jax.random.key(1), agents).obs, np.float32)
         policy = train._train_policy(ag, True)
@@ -108,6 +109,8 @@ def main():
     ap.add_argument("--loops", default="both", choices=["both", "looped", "unrolled"])
     ap.add_argument("--cases", default="act,plan,disturb")
     ap.add_argument("--save-actions", default=None, help="write the executed actions (npz) to compare precisions")
+    ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"],
+                    help="the planner's model rollout (agent.make(rollout=...)); 'plan' always uses xla")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     loops = {"both": (False, True), "looped": (False,), "unrolled": (True,)}[args.loops]
@@ -120,7 +123,7 @@ def main():
     dev = jax.devices()[0]
     rows, diffs, saved = [], {}, {}
     for a in args.agents:
-        r, d, acts = bench(a, args.calls, args.candidates, loops, cases)
+        r, d, acts = bench(a, args.calls, args.candidates, loops, cases, args.rollout)
         rows += r
         diffs[a] = d
         saved.update({f"agents{a}_{'unrolled' if u else 'looped'}": x for u, x in acts.items()})
@@ -130,7 +133,7 @@ def main():
     out = args.out or f"results/bench_policy_{dev.platform}.json"
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
-                matmul_precision=args.precision, candidates=args.candidates, calls=args.calls)
+                matmul_precision=args.precision, candidates=args.candidates, calls=args.calls, rollout=args.rollout)
     with open(out, "w") as f:
         json.dump(dict(info=info, rows=rows, max_action_diff=diffs), f, indent=2)
     md = [f"# One control step of the training policy ({info['device_kind']}, jax {info['jax']}, precision "

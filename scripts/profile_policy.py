@@ -81,6 +81,7 @@ def main():
     ap.add_argument("--looped", action="store_true", help="the planner's loops as XLA loops (default unrolled)")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--label", default="default")
+    ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"])
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.agents < 1 or args.calls < 1 or args.candidates < 4:
@@ -93,7 +94,7 @@ def main():
 
     jax.config.update("jax_default_matmul_precision", "highest")
     dev = jax.devices()[0]
-    env, ag, state, train = bench_policy.build(args.agents, not args.looped, args.candidates)
+    env, ag, state, train = bench_policy.build(args.agents, not args.looped, args.candidates, args.rollout)
     params, hyper, planner = state.lira.params, state.lira.hyper, state.planner
     obs = jnp.asarray(np.asarray(env.reset_batch(jax.random.key(1), args.agents).obs, np.float32))
     policy = train._train_policy(ag, True)

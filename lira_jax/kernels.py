@@ -1,0 +1,141 @@
+"""A fused Pallas kernel for the planner's model rollout (``model.mean_rollout_return``), for GPUs.
+
+Why: on an H100 the policy step of 36 agents runs 387 kernels; the mean rollout of the
+disturbance-marginalized model (H = 12 steps × K = 4 iterations × [Dense → RMSNorm → Squish] × 2 → Dense)
+is 83 % of their time and most of the launch gaps between them (``results/profile_policy_gpu.md``). This
+kernel runs the whole H-step rollout of a block of candidates in one program, the state and the hidden
+activations staying in registers, so one planner iteration is one launch instead of ≈ 84.
+
+What it computes is exactly ``model.mean_rollout_return`` (the same layers, RMSNorm over the real width,
+Squish, output scaling and residual state update; the same float32 dots at ``Precision.HIGHEST``), up to float
+rounding: the first layer's dot is split into a state part and an action part (Σ over [s, a] summed in
+another order), and Triton's reductions and transcendental functions round differently from XLA's. The
+widths are zero-padded to powers of two (Triton's tiles); padded units stay exactly zero.
+
+``interpret=True`` runs the same kernel through the Pallas interpreter (any backend, slow): that is how the
+tests check it on a CPU. Experimental: opt in with ``agent.make(..., rollout="pallas")`` or
+``python -m lira_jax.sweep --rollout pallas``; see docs/mpc.md.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+from lira_jax.model import WorldModel
+from lira_jax.nn import squish
+
+ROLLOUTS = ("xla", "pallas", "pallas-interpret")
+
+
+def _pow2(n: int, least: int = 16) -> int:
+    p = least
+    while p < n:
+        p *= 2
+    return p
+
+
+def _pad(x, shape):
+    return jnp.pad(x, [(0, s - d) for s, d in zip(shape, x.shape)])
+
+
+def _check_model(model: WorldModel, base: dict):
+    names = sorted(base)
+    if names != ["dense_0", "dense_1", "norm_0", "norm_1", "output"]:
+        raise ValueError("rollout='pallas' needs the paper's common architecture (2 hidden Dense layers with "
+                         f"RMSNorm and Squish); the model's base network has layers {names}")
+
+
+def pack(model: WorldModel, params) -> dict:
+    """The base network's parameters for the kernel: split, zero-padded float32 arrays (no agent axis)."""
+    base = params["params"]["base"]
+    _check_model(model, base)
+    o, r = model.obs_dim, model.reward_dim
+    y = o + r
+    w1 = base["dense_0"]["kernel"]
+    m = w1.shape[0] - o
+    hidden = w1.shape[1]
+    sp, mp, hp = _pow2(y), _pow2(m), _pow2(hidden)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    row = lambda x, n: _pad(f32(x).reshape(1, -1), (1, n))  # noqa: E731
+    out_scale = jnp.asarray(model.output_scale, jnp.float32) if model.output_scale else jnp.ones(y, jnp.float32)
+    shift = jnp.asarray(model.input_shift, jnp.float32) if model.input_shift else jnp.zeros(o, jnp.float32)
+    scale = jnp.asarray(model.input_scale, jnp.float32) if model.input_scale else jnp.ones(o, jnp.float32)
+    # padded columns: shift 0 and scale 1, so a zero state column normalizes to zero
+    scale_p = jnp.concatenate([scale, jnp.ones(sp - o, jnp.float32)]).reshape(1, sp)
+    cols = jnp.arange(sp)
+    return {
+        "shift": row(shift, sp), "scale": scale_p,
+        "w1s": _pad(f32(w1[:o]), (sp, hp)), "w1a": _pad(f32(w1[o:]), (mp, hp)), "b1": row(base["dense_0"]["bias"], hp),
+        "g1": row(base["norm_0"]["scale"], hp),
+        "w2": _pad(f32(base["dense_1"]["kernel"]), (hp, hp)), "b2": row(base["dense_1"]["bias"], hp),
+        "g2": row(base["norm_1"]["scale"], hp),
+        # only the location half of the output layer: the mean rollout never needs the scale
+        "w3": _pad(f32(base["output"]["kernel"][:, :y]), (hp, sp)), "b3": row(base["output"]["bias"][:y], sp),
+        "out_scale": row(out_scale, sp),
+        "state_mask": (cols < o).astype(jnp.float32).reshape(1, sp),
+        "reward_mask": ((cols >= o) & (cols < y)).astype(jnp.float32).reshape(1, sp),
+    }
+
+
+_ORDER = ("shift", "scale", "w1s", "w1a", "b1", "g1", "w2", "b2", "g2", "w3", "b3", "out_scale", "state_mask",
+          "reward_mask")
+
+
+def _kernel(s0_ref, a_ref, *refs, horizon, hidden, eps, residual):
+    *w_refs, out_ref = refs
+    w = {k: r[...] for k, r in zip(_ORDER, w_refs)}
+    hi = jax.lax.Precision.HIGHEST
+    block = a_ref.shape[1]
+    s = jnp.broadcast_to(s0_ref[...], (block, s0_ref.shape[1]))
+    keep = 1.0 if residual else 0.0
+
+    def norm_act(h, g):
+        ms = jnp.sum(h * h, axis=1, keepdims=True) / hidden  # padded units are 0: the mean over the real width
+        return squish(h * jax.lax.rsqrt(ms + eps) * g)
+
+    total = jnp.zeros((block,), jnp.float32)
+    for t in range(horizon):
+        a = a_ref[t]
+        x = (s - w["shift"]) / w["scale"]
+        h = jnp.dot(x, w["w1s"], precision=hi) + jnp.dot(a, w["w1a"], precision=hi) + w["b1"]
+        h = norm_act(h, w["g1"])
+        h = norm_act(jnp.dot(h, w["w2"], precision=hi) + w["b2"], w["g2"])
+        loc = (jnp.dot(h, w["w3"], precision=hi) + w["b3"]) * w["out_scale"]
+        total = total + jnp.sum(loc * w["reward_mask"], axis=1)
+        s = (keep * s + loc) * w["state_mask"]
+    out_ref[...] = total
+
+
+def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 64, interpret: bool = False):
+    """``model.mean_rollout_return`` as one Pallas kernel: s0 [obs_dim], actions [N, H, m] → returns [N].
+
+    ``block`` candidates per program (a power of two ≥ 16 dividing N after padding). vmap it over agents
+    (Pallas adds a grid axis). ``interpret``: run through the Pallas interpreter (CPU tests).
+    """
+    if block < 16 or block & (block - 1):
+        raise ValueError(f"block={block}: must be a power of two >= 16")
+    n, horizon, m = actions.shape
+    p = pack(model, params)
+    sp, hp, mp = p["w1s"].shape[0], p["w1s"].shape[1], p["w1a"].shape[0]
+    if m > mp:
+        raise ValueError(f"actions have {m} dims, the model's first layer takes {mp}")
+    n_pad = -(-n // block) * block
+    a = jnp.swapaxes(jnp.asarray(actions, jnp.float32), 0, 1)  # [H, N, m]: step t is a leading index
+    a = _pad(a, (_pow2(horizon, 1), n_pad, mp))
+    s0p = _pad(jnp.asarray(s0, jnp.float32).reshape(1, -1), (1, sp))
+    hidden = params["params"]["base"]["dense_0"]["kernel"].shape[1]
+    eps = 1e-6  # flax RMSNorm default, as in lira_jax.nn.MLP (norm_epsilon)
+    full = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)  # noqa: E731
+    weights = [p[k] for k in _ORDER]
+    out = pl.pallas_call(
+        functools.partial(_kernel, horizon=horizon, hidden=float(hidden), eps=eps, residual=model.residual),
+        out_shape=jax.ShapeDtypeStruct((n_pad,), jnp.float32),
+        grid=(n_pad // block,),
+        in_specs=[full(s0p), pl.BlockSpec((a.shape[0], block, mp), lambda i: (0, i, 0))] + [full(x) for x in weights],
+        out_specs=pl.BlockSpec((block,), lambda i: (i,)),
+        interpret=interpret,
+    )(s0p, a, *weights)
+    return out[:n]
