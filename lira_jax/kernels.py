@@ -86,7 +86,7 @@ _ORDER = ("shift", "scale", "w1s", "w1a", "b1", "g1", "w2", "b2", "g2", "w3", "b
 
 def _kernel(s0_ref, a_ref, *refs, horizon, hidden, eps, residual):
     *w_refs, out_ref = refs
-    w = {k: r[...] for k, r in zip(_ORDER, w_refs)}
+    r = dict(zip(_ORDER, w_refs))
     hi = jax.lax.Precision.HIGHEST
     block = a_ref.shape[1]
     s = jnp.broadcast_to(s0_ref[...], (block, s0_ref.shape[1]))
@@ -98,14 +98,15 @@ def _kernel(s0_ref, a_ref, *refs, horizon, hidden, eps, residual):
 
     total = jnp.zeros((block,), jnp.float32)
     for t in range(horizon):
-        a = a_ref[t]
-        x = (s - w["shift"]) / w["scale"]
-        h = jnp.dot(x, w["w1s"], precision=hi) + jnp.dot(a, w["w1a"], precision=hi) + w["b1"]
-        h = norm_act(h, w["g1"])
-        h = norm_act(jnp.dot(h, w["w2"], precision=hi) + w["b2"], w["g2"])
-        loc = (jnp.dot(h, w["w3"], precision=hi) + w["b3"]) * w["out_scale"]
-        total = total + jnp.sum(loc * w["reward_mask"], axis=1)
-        s = (keep * s + loc) * w["state_mask"]
+        # the matrices are read where they are used (cached), not held across the unrolled steps
+        x = (s - r["shift"][...]) / r["scale"][...]
+        h = (jnp.dot(x, r["w1s"][...], precision=hi) + jnp.dot(a_ref[t], r["w1a"][...], precision=hi)
+             + r["b1"][...])
+        h = norm_act(h, r["g1"][...])
+        h = norm_act(jnp.dot(h, r["w2"][...], precision=hi) + r["b2"][...], r["g2"][...])
+        loc = (jnp.dot(h, r["w3"][...], precision=hi) + r["b3"][...]) * r["out_scale"][...]
+        total = total + jnp.sum(loc * r["reward_mask"][...], axis=1)
+        s = (keep * s + loc) * r["state_mask"][...]
     out_ref[...] = total
 
 
