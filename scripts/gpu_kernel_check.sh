@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Is the fused Pallas rollout (lira_jax.kernels, --rollout pallas) correct and faster on this GPU? One
+# command, about 3 minutes, everything side by side on one card:
+#   1. the policy step of 36 agents (unrolled planner, full float32), xla vs pallas: median / p99 ms and the
+#      executed actions (their largest difference is printed);
+#   2. a device trace of the pallas step (kernels per call, busy vs span), appended to the xla profile;
+#   3. one training episode, 36 agents, xla vs pallas (collection and learning seconds).
+# Results into $OUT: bp_<rollout>.{json,md}, act_<rollout>.npz, profile_policy_gpu.{jsonl,md},
+# bench_episode_<rollout>.{json,md}.
+set -u
+if [ ! -d /tmp/site/mujoco ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+O=${OUT:-/tmp/kernel_out}; mkdir -p "$O"
+nvidia-smi -L
+for r in xla pallas; do
+  python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
+    --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
+done
+python3 - "$O" <<'PY'
+import sys, numpy as np
+o = sys.argv[1]
+try:
+    a, b = np.load(f"{o}/act_xla.npz"), np.load(f"{o}/act_pallas.npz")
+    k = "agents36_unrolled"
+    print(f"executed actions, pallas vs xla: max |diff| = {np.max(np.abs(a[k] - b[k])):.3g}")
+except Exception as e:  # the pallas case failed above
+    print("no comparison:", e)
+PY
+cp results/profile_policy_gpu.jsonl "$O/" 2>/dev/null
+python3 scripts/profile_policy.py --label pallas --rollout pallas --out "$O/profile_policy_gpu.jsonl" 2>&1 \
+  | grep -v -i warn | tail -2
+for r in xla pallas; do
+  python3 scripts/bench_episode.py --agents 36 --collect host --steps 500 --fill 50000 --rollout $r \
+    --out "$O/bench_episode_$r.json" 2>&1 | grep -v -i warn | grep "^| host" | tail -2
+done
+ls -la "$O"
