@@ -110,11 +110,19 @@ def _kernel(s0_ref, a_ref, *refs, horizon, hidden, eps, residual):
     out_ref[...] = total
 
 
-def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 64, interpret: bool = False):
+def _triton_params(num_warps: int):
+    from jax.experimental.pallas import triton as plgpu
+
+    return plgpu.CompilerParams(num_warps=int(num_warps))
+
+
+def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 64, interpret: bool = False,
+                        num_warps=None):
     """``model.mean_rollout_return`` as one Pallas kernel: s0 [obs_dim], actions [N, H, m] → returns [N].
 
-    ``block`` candidates per program (a power of two ≥ 16 dividing N after padding). vmap it over agents
-    (Pallas adds a grid axis). ``interpret``: run through the Pallas interpreter (CPU tests).
+    ``block`` candidates per program (a power of two ≥ 16; N is padded to a multiple). vmap it over agents
+    (Pallas adds a grid axis). ``interpret``: run through the Pallas interpreter (CPU tests). ``num_warps``:
+    Triton warps per program (default: Triton's).
     """
     if block < 16 or block & (block - 1):
         raise ValueError(f"block={block}: must be a power of two >= 16")
@@ -138,5 +146,6 @@ def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 
         in_specs=[full(s0p), pl.BlockSpec((a.shape[0], block, mp), lambda i: (0, i, 0))] + [full(x) for x in weights],
         out_specs=pl.BlockSpec((block,), lambda i: (i,)),
         interpret=interpret,
+        **({} if interpret or num_warps is None else {"compiler_params": _triton_params(num_warps)}),
     )(s0p, a, *weights)
     return out[:n]

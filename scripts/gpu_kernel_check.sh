@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # Is the fused Pallas rollout (lira_jax.kernels, --rollout pallas) correct and faster on this GPU? One
-# command, about 3 minutes, everything side by side on one card:
+# command, about 4 minutes, everything side by side on one card:
+#   0. the returns function alone, xla vs pallas at blocks 32/64/128 × 4/8 warps (scripts/bench_kernel.py);
 #   1. the policy step of 36 agents (unrolled planner, full float32), xla vs pallas: median / p99 ms and the
 #      executed actions (their largest difference is printed);
 #   2. a device trace of the pallas step (kernels per call, busy vs span), appended to the xla profile;
 #   3. one training episode, 36 agents, xla vs pallas (collection and learning seconds).
-# Results into $OUT: bp_<rollout>.{json,md}, act_<rollout>.npz, profile_policy_gpu.{jsonl,md},
+# Results into $OUT: bench_kernel_gpu.{json,md}, bp_<rollout>.{json,md}, act_<rollout>.npz, profile_policy_gpu.{jsonl,md},
 # bench_episode_<rollout>.{json,md}.
 set -u
 if [ ! -d /tmp/site/mujoco ]; then
@@ -14,6 +15,8 @@ fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 O=${OUT:-/tmp/kernel_out}; mkdir -p "$O"
 nvidia-smi -L
+python3 scripts/bench_kernel.py --blocks 32 64 128 --warps 4 8 --out "$O/bench_kernel_gpu.json" 2>&1 \
+  | grep -v -i warn | tail -9
 for r in xla pallas; do
   python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
     --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5

@@ -1,0 +1,99 @@
+"""The planner's returns function alone: the XLA mean rollout vs the fused Pallas kernel (lira_jax.kernels).
+
+Tail3 model sizes with the sweep's normalization, ``--agents`` agents (vmapped) × ``--candidates`` kept
+candidates × H = 12 steps (one planner iteration's rollout); median / p99 µs per call after compile, and the
+largest relative difference of the returns from the XLA rollout, for every ``--blocks`` × ``--warps``.
+
+    python scripts/bench_kernel.py [--agents 36] [--candidates 256] [--blocks 16 32 64 128] [--warps 4 8]
+                                   [--interpret] [--out results/bench_kernel_<platform>.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agents", type=int, default=36)
+    ap.add_argument("--candidates", type=int, default=256)
+    ap.add_argument("--blocks", type=int, nargs="+", default=[16, 32, 64, 128])
+    ap.add_argument("--warps", type=int, nargs="+", default=[4, 8])
+    ap.add_argument("--calls", type=int, default=200)
+    ap.add_argument("--interpret", action="store_true", help="the Pallas interpreter (CPU check of the script)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import envs.worm as worm
+    from lira_jax import kernels, lira
+    from lira_jax.model import mean_rollout_return
+
+    jax.config.update("jax_default_matmul_precision", "highest")
+    dev = jax.devices()[0]
+    env = worm.make("tail3", "mujoco")
+    cfg = lira.preset("proposal", env.obs_size, env.action_size, env.disturbance_size, **worm.normalization("tail3"))
+    learner = lira.learner(cfg)
+    keys = jax.random.split(jax.random.key(0), args.agents)
+    params = jax.vmap(learner.init)(keys).params["model"]
+    leaves, tdef = jax.tree.flatten(params)
+    ks = jax.random.split(jax.random.key(1), len(leaves))
+    params = jax.tree.unflatten(tdef, [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, ks)])
+    model = learner.model
+    s0 = jnp.asarray(np.asarray(env.reset_batch(jax.random.key(2), args.agents).obs), jnp.float32)
+    acts = jax.random.uniform(jax.random.key(3), (args.agents, args.candidates, 12, env.action_size), minval=-1,
+                              maxval=1)
+
+    def timed(fn):
+        out = jax.block_until_ready(fn(params, s0, acts))
+        ts = []
+        for _ in range(args.calls):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(params, s0, acts))
+            ts.append(time.perf_counter() - t0)
+        return out, float(np.median(ts) * 1e6), float(np.percentile(ts, 99) * 1e6)
+
+    ref, med, p99 = timed(jax.jit(jax.vmap(lambda p, s, a: mean_rollout_return(model, p, s, a, unroll=True))))
+    rows = [{"rollout": "xla", "block": None, "warps": None, "median_us": med, "p99_us": p99, "max_rel_diff": 0.0}]
+    print(json.dumps(rows[-1]), flush=True)
+    scale = float(jnp.max(jnp.abs(ref)))
+    for b in args.blocks:
+        for w in ([None] if args.interpret else args.warps):
+            fn = jax.jit(jax.vmap(lambda p, s, a, b=b, w=w: kernels.mean_rollout_return(
+                model, p, s, a, block=b, num_warps=w, interpret=args.interpret)))
+            try:
+                out, med, p99 = timed(fn)
+                diff = float(jnp.max(jnp.abs(out - ref))) / scale
+            except Exception as e:  # a block/warps combination Triton cannot compile
+                print(f"block {b} warps {w}: {type(e).__name__}: {str(e)[:300]}", flush=True)
+                continue
+            rows.append({"rollout": "pallas", "block": b, "warps": w, "median_us": med, "p99_us": p99,
+                         "max_rel_diff": diff})
+            print(json.dumps(rows[-1]), flush=True)
+    out = args.out or f"results/bench_kernel_{dev.platform}.json"
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    info = {"platform": dev.platform, "device_kind": dev.device_kind, "jax": jax.__version__, "agents": args.agents,
+            "candidates": args.candidates, "interpret": args.interpret}
+    with open(out, "w") as f:
+        json.dump({"info": info, "rows": rows}, f, indent=2)
+    md = [f"# The planner's returns function ({info['device_kind']}, jax {info['jax']})", "",
+          f"{args.agents} agents × {args.candidates} candidates × H = 12 (one planner iteration's rollout), full "
+          "float32; max rel diff = largest |returns − XLA returns| / max |XLA returns|.", "",
+          "| rollout | block | warps | median µs | p99 µs | max rel diff |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['rollout']} | {r['block'] or '-'} | {r['warps'] or '-'} | {r['median_us']:.0f} | "
+                  f"{r['p99_us']:.0f} | {r['max_rel_diff']:.2g} |")
+    with open(out.replace(".json", ".md"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
