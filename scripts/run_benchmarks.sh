@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Run the benchmark scripts of issues 2-5 on the current machine and put their JSON/Markdown in OUTDIR.
-#   bash scripts/run_benchmarks.sh OUTDIR [part]      part: train_step | mpc | env | episode | policy | all (default)
+#   bash scripts/run_benchmarks.sh OUTDIR [part]
+#   part: train_step | mpc | env | episode | policy | kernel | all (default); kernel (and the device trace in
+#   policy) only on a GPU
 # On the GPU machine (see ../shared/device/README.md) run it after installing the carried wheels.
 set -u
 out=${1:?usage: run_benchmarks.sh OUTDIR [part]}
@@ -19,10 +21,18 @@ if [[ $part == all || $part == env ]]; then
   run $py scripts/bench_env.py --out "$out/bench_env_$plat.json" --md "$out/bench_env_$plat.md"
 fi
 if [[ $part == all || $part == episode ]]; then
-  run $py scripts/bench_episode.py --agents 1 36 --collect host jit --steps ${EPISODE_STEPS:-500} \
-      --fill 10000 --out "$out/bench_episode_$plat.json"
+  run $py scripts/bench_episode.py --agents 1 12 36 --collect host --steps ${EPISODE_STEPS:-500} \
+      --fill 50000 --out "$out/bench_episode_$plat.json"
+  run $py scripts/bench_episode.py --agents 1 36 --collect jit --steps 200 --fill 10000 \
+      --out "$out/bench_episode_jit_$plat.json"
 fi
 if [[ $part == all || $part == policy ]]; then
   run $py scripts/bench_policy.py --agents 1 36 --out "$out/bench_policy_$plat.json"
   run $py scripts/bench_physics_gaps.py --out "$out/physics_gaps_$plat.json"
+  if [[ $plat == gpu ]]; then
+    run $py scripts/profile_policy.py --out "$out/profile_policy_$plat.jsonl"
+  fi
+fi
+if [[ ($part == all || $part == kernel) && $plat == gpu ]]; then
+  run $py scripts/bench_kernel.py --out "$out/bench_kernel_$plat.json"
 fi
