@@ -1,4 +1,6 @@
 """The fused Pallas rollout kernel (lira_jax.kernels) computes model.mean_rollout_return (interpreter, CPU)."""
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,3 +86,25 @@ def test_sweep_refuses_the_gpu_kernel_on_a_cpu(capsys):
         sweep.parse_args(["--rollout", "pallas"])
     assert e.value.code == 2
     assert "--rollout pallas needs a GPU" in capsys.readouterr().err
+
+
+def test_sweep_with_the_kernel_matches_the_xla_sweep(tmp_path):
+    """--rollout threads through training and evaluation: one smoke episode with the kernel (interpreter)
+    gives the XLA run's numbers to float rounding."""
+    from lira_jax import sweep
+    from lira_jax.train import read_jsonl
+
+    rows, evals = {}, {}
+    for rollout in ("xla", "pallas-interpret"):
+        args = sweep.parse_args(["--preset", "smoke", "--conditions", "proposal", "--episodes", "1", "--no-report",
+                                 "--no-progress", "--rollout", rollout, "--out", str(tmp_path / rollout)])
+        sweep.run(sweep.resolve(args), resume=False, progress=False, do_eval=True, do_report=False)
+        main = tmp_path / rollout / "tail3" / "main"
+        rows[rollout] = read_jsonl(str(main / "metrics.jsonl"))
+        with open(main / "eval.json") as f:
+            evals[rollout] = json.load(f)["returns"]
+    a, b = rows["pallas-interpret"][0], rows["xla"][0]
+    for k in ("score", "l_m", "l_a", "gap", "dscale"):
+        assert a[k] == pytest.approx(b[k], rel=1e-3, abs=1e-3), k
+    for name in evals["xla"]:
+        np.testing.assert_allclose(evals["pallas-interpret"][name], evals["xla"][name], rtol=1e-2, atol=1e-2)
