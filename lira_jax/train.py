@@ -158,7 +158,7 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
     dist = np.zeros((steps, b, env.disturbance_size), np.float32)
     rew = np.zeros((steps, b), np.float32)
     obs[0] = env_state.obs
-    policy_keys = shard_agents(_fold_in(keys, 1), mesh) if mesh is not None else _fold_in(keys, 1)
+    policy_keys = shard_agents(_fold_in(keys, 1), mesh)  # unchanged without a mesh
     policy_s = env_s = 0.0
     for t in range(steps):
         t0 = time.perf_counter()
