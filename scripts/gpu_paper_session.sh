@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The whole Tail3 paper run (issue 5) in as few GPU commands as possible, each one the same call:
+#   RUN=/tmp/runs/paper bash scripts/gpu_paper_session.sh
+# The first command on a machine decides the planner's rollout on this card: it times the 36-agent policy step
+# with --rollout xla and pallas (scripts/bench_policy.py, 200 calls each), compares the executed actions, and
+# keeps pallas only if it compiled, its actions match xla's to ACT_TOL (default 0.05) and its median step is
+# at least 5 % faster. The choice is written to $RUN/rollout so that every later command resumes the same run
+# (the checkpoint fingerprint includes the rollout). Then it runs scripts/gpu_paper_run.sh with what is left of
+# CMD_LIMIT (default 560 s). Chain further calls within the machine's warm window until "sweep exit code 0".
+set -u
+T0=$(date +%s)
+RUN=${RUN:-/tmp/runs/paper}; export RUN
+mkdir -p "$RUN"
+if [ ! -d /tmp/site/mujoco ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+O=${OUT:-/tmp/session_out}; mkdir -p "$O"
+if [ ! -f "$RUN/rollout" ]; then
+  for r in xla pallas; do
+    timeout 150 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
+      --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | grep -v -i warn | grep "^| 36\|Error" | tail -4
+  done
+  python3 - "$O" "$RUN/rollout" "${ACT_TOL:-0.05}" <<'PY'
+import json, sys
+import numpy as np
+o, dest, tol = sys.argv[1], sys.argv[2], float(sys.argv[3])
+choice, why = "xla", ""
+try:
+    x, p = (json.load(open(f"{o}/bp_{r}.json"))["rows"][0]["median_ms"] for r in ("xla", "pallas"))
+    k = "agents36_unrolled"
+    d = float(np.max(np.abs(np.load(f"{o}/act_xla.npz")[k] - np.load(f"{o}/act_pallas.npz")[k])))
+    why = f"policy step xla {x:.2f} ms, pallas {p:.2f} ms, executed actions max |diff| {d:.3g}"
+    if d <= tol and p <= 0.95 * x:
+        choice = "pallas"
+except Exception as e:  # pallas did not compile or run here
+    why = f"pallas case failed: {e!r}"
+print(f"rollout: {choice} ({why})")
+open(dest, "w").write(choice + "\n")
+json.dump(dict(choice=choice, why=why), open(f"{o}/rollout_choice.json", "w"))
+PY
+fi
+R=$(cat "$RUN/rollout")
+LEFT=$(( ${CMD_LIMIT:-560} - ($(date +%s) - T0) - 25 ))
+echo "rollout $R, time limit $LEFT s"
+TIME_LIMIT=$LEFT bash scripts/gpu_paper_run.sh --rollout "$R" "$@"
