@@ -110,10 +110,12 @@ def _kernel(s0_ref, a_ref, *refs, horizon, hidden, eps, residual):
     out_ref[...] = total
 
 
-def _triton_params(num_warps: int):
-    from jax.experimental.pallas import triton as plgpu
+def _triton_params(num_warps):
+    """Triton compiler parameters. Always passed on a GPU: without them, jax >= 0.10 lowers ``pallas_call`` to
+    Mosaic GPU (``jax_pallas_use_mosaic_gpu`` defaults to True), which has no vmapped grids (the agent axis)."""
+    from jax.experimental.pallas import triton as pltriton
 
-    return plgpu.CompilerParams(num_warps=int(num_warps))
+    return pltriton.CompilerParams(**({} if num_warps is None else {"num_warps": int(num_warps)}))
 
 
 def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 64, interpret: bool = False,
@@ -146,6 +148,6 @@ def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 
         in_specs=[full(s0p), pl.BlockSpec((a.shape[0], block, mp), lambda i: (0, i, 0))] + [full(x) for x in weights],
         out_specs=pl.BlockSpec((block,), lambda i: (i,)),
         interpret=interpret,
-        **({} if interpret or num_warps is None else {"compiler_params": _triton_params(num_warps)}),
+        **({} if interpret else {"compiler_params": _triton_params(num_warps)}),
     )(s0p, a, *weights)
     return out[:n]

@@ -6,20 +6,21 @@
 #      executed actions (their largest difference is printed);
 #   2. a device trace of the pallas step (kernels per call, busy vs span), appended to the xla profile;
 #   3. one training episode, 36 agents, xla vs pallas (collection and learning seconds).
-# Results into $OUT: bench_kernel_gpu.{json,md}, bp_<rollout>.{json,md}, act_<rollout>.npz, profile_policy_gpu.{jsonl,md},
+# Results, with every step's whole log (<step>.log), packed into $OUT/kernel_check.tgz (at most 8 files come back):
+# bench_kernel_gpu.{json,md}, bp_<rollout>.{json,md}, act_<rollout>.npz, profile_policy_gpu.{jsonl,md},
 # bench_episode_<rollout>.{json,md}.
 set -u
 if [ ! -d /tmp/site/mujoco ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-O=${OUT:-/tmp/kernel_out}; mkdir -p "$O"
+O=/tmp/kernel_out; mkdir -p "$O"
 nvidia-smi -L
 python3 scripts/bench_kernel.py --blocks 32 64 128 --warps 4 8 --out "$O/bench_kernel_gpu.json" 2>&1 \
-  | grep -v -i warn | tail -9
+  | tee "$O/bench_kernel.log" | grep -v -i warn | tail -9
 for r in xla pallas; do
   python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
-    --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
+    --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | tee "$O/bp_$r.log" | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
 done
 python3 - "$O" <<'PY'
 import sys, numpy as np
@@ -33,9 +34,10 @@ except Exception as e:  # the pallas case failed above
 PY
 cp results/profile_policy_gpu.jsonl "$O/" 2>/dev/null
 python3 scripts/profile_policy.py --label pallas --rollout pallas --out "$O/profile_policy_gpu.jsonl" 2>&1 \
-  | grep -v -i warn | tail -2
+  | tee "$O/profile_pallas.log" | grep -v -i warn | tail -2
 for r in xla pallas; do
   python3 scripts/bench_episode.py --agents 36 --collect host --steps 500 --fill 50000 --rollout $r \
-    --out "$O/bench_episode_$r.json" 2>&1 | grep -v -i warn | grep "^| host" | tail -2
+    --out "$O/bench_episode_$r.json" 2>&1 | tee "$O/bench_episode_$r.log" | grep -v -i warn | grep "^| host" | tail -2
 done
 ls -la "$O"
+[ -n "${OUT:-}" ] && tar czf "$OUT/kernel_check.tgz" -C "$O" .

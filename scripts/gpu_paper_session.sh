@@ -16,11 +16,14 @@ if [ ! -d /tmp/site/mujoco ]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-O=${OUT:-/tmp/session_out}; mkdir -p "$O"
+O=/tmp/session_out; mkdir -p "$O"  # packed into $OUT/rollout_choice.tgz (at most 8 files come back)
 if [ ! -f "$RUN/rollout" ]; then
   for r in xla pallas; do
+    # the whole log comes back (bp_<rollout>.log): a failure must say why
     timeout 150 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
-      --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | grep -v -i warn | grep "^| 36\|Error" | tail -4
+      --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" > "$O/bp_$r.log" 2>&1
+    echo "bench_policy --rollout $r: exit code $? (124: the 150-s timeout)"
+    grep -v -i warn "$O/bp_$r.log" | grep "^| 36" | tail -2
   done
   python3 - "$O" "$RUN/rollout" "${ACT_TOL:-0.05}" <<'PY'
 import json, sys
@@ -40,6 +43,7 @@ print(f"rollout: {choice} ({why})")
 open(dest, "w").write(choice + "\n")
 json.dump(dict(choice=choice, why=why), open(f"{o}/rollout_choice.json", "w"))
 PY
+  [ -n "${OUT:-}" ] && tar czf "$OUT/rollout_choice.tgz" -C "$O" .
 fi
 R=$(cat "$RUN/rollout")
 LEFT=$(( ${CMD_LIMIT:-560} - ($(date +%s) - T0) - 25 ))

@@ -68,6 +68,26 @@ def test_agent_with_the_kernel_plans_like_the_xla_agent():
         agent_lib.make(cfg, mcfg, rollout="triton")
 
 
+def test_vmapped_agents_with_the_kernel_lower_for_cuda_through_triton():
+    """The sweep's case (the kernel vmapped over agents inside the planner) lowers for a GPU on this CPU machine,
+    through Triton: jax >= 0.10 lowers a plain ``pallas_call`` to Mosaic GPU, which has no vmapped grids (that
+    assertion is what the first GPU try of --rollout pallas met)."""
+    import re
+
+    cfg = lira.preset("proposal", OBS, ACT, DIST, **STATS)
+    ag = agent_lib.make(cfg, mpc.AccelMPPIConfig(num_candidates=64, unroll=True), rollout="pallas")
+    state = jax.vmap(ag.init)(jax.random.split(jax.random.key(0), 2))
+    step = jax.jit(jax.vmap(lambda p, h, pl, o, k: ag.act(p, h, pl, o, k, True).action))
+    args = (state.lira.params, state.lira.hyper, state.planner, jnp.zeros((2, OBS)),
+            jax.random.split(jax.random.key(1), 2))
+    triton = "__gpu$xla.gpu.triton"
+    exported = jax.export.export(step, platforms=["cuda"],
+                                 disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(triton)])(*args)
+    targets = set(re.findall(r"custom_call @([\w$.]+)", exported.mlir_module()))
+    assert triton in targets, targets
+    assert exported.out_avals[0].shape == (2, ACT)
+
+
 def test_kernel_refuses_bad_blocks_and_other_architectures():
     model, params = _model_and_params(jax.random.key(0))
     with pytest.raises(ValueError, match="power of two"):
