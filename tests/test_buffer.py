@@ -63,3 +63,33 @@ def test_permutation_differs_between_epochs_and_vmaps():
     perms = jax.vmap(B.epoch_permutation)(jax.random.split(jax.random.key(0), 3), bufs)
     for p in perms:
         assert sorted(np.asarray(p[:50]).tolist()) == list(range(50))
+
+
+@pytest.mark.parametrize("first", [7, 5], ids=["wrapped", "exactly-full"])
+def test_checkpoint_relays_agents_rings_oldest_first_into_a_larger_capacity(tmp_path, first):
+    """A run extended with more episodes restores its [agents, capacity] buffers into a larger capacity:
+    each agent's rows oldest-first, the next row written after them, no empty row counted as stored. (The
+    capacity of stacked buffers is their second axis; reading the first, the number of agents, skipped
+    the re-layout, so new rows overwrote the oldest while empty rows were replayed as data.)"""
+    from lira_jax.checkpoint import RunCheckpointer
+
+    example = {"id": jnp.int32(0), "x": jnp.zeros(2)}
+    small = jax.vmap(lambda _: B.init(5, example))(jnp.arange(3))
+    offsets = jnp.array([0, 100, 200])
+    for start, n in ((0, 5), (5, first - 5)):  # 7 rows: each ring holds 2..6 as [5, 6, 2, 3, 4]
+        if n:
+            rows = jax.vmap(lambda off: jax.tree.map(lambda r: r + off.astype(r.dtype), _rows(start, n)))(offsets)
+            small = jax.vmap(B.add)(small, rows)
+    ck = RunCheckpointer(tmp_path / "ck", {"run": 1})
+    state = {"w": jnp.zeros(2)}
+    ck.save(1, state, small, jax.random.key(0), [])
+    large = jax.vmap(lambda _: B.init(8, example))(jnp.arange(3))
+    _, restored, _, _ = ck.restore(1, state, large)
+    np.testing.assert_array_equal(restored.size, [5, 5, 5])
+    np.testing.assert_array_equal(restored.pos, [5, 5, 5])
+    for a, off in enumerate((0, 100, 200)):
+        np.testing.assert_array_equal(restored.data["id"][a, :5], off + np.arange(first - 5, first))
+    grown = jax.vmap(B.add)(restored, jax.vmap(lambda _: _rows(50, 1))(jnp.arange(3)))
+    np.testing.assert_array_equal(grown.size, [6, 6, 6])
+    np.testing.assert_array_equal(grown.data["id"][:, 5], [50, 50, 50])
+    np.testing.assert_array_equal(grown.data["id"][0, :5], np.arange(first - 5, first))
