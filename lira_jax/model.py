@@ -117,6 +117,19 @@ def log_prob_aware(model: WorldModel, y, loc, scale, raw):
         bound=model.bound, alpha=model.transformability)
 
 
+def gap_per_dim(model: WorldModel, y, loc, scale, raw):
+    """ln p_w(y | s, a; d, θ) − ln p_w(y | s, a; θ) per dimension of y = [s', r], shape [..., D].
+
+    Both models factorize over the dimensions (diagonal Gaussian; the RNF's spline acts on each standardized
+    dimension, conditioned on d), so this sums to the light-robust gap of eq:light_robust:
+    ``gap_per_dim(...).sum(-1) == log_prob_aware(...) - log_prob_marginal(...)``. Used to see which parts of
+    the state the gap comes from (``scripts/gap_decomposition.py``).
+    """
+    e, ld = flows.transform((y - loc) / scale, raw, kind=model.spline_kind, num_bins=model.num_bins,
+                            bound=model.bound, alpha=model.transformability, inverse=True)
+    return norm.logpdf(e) + ld - norm.logpdf((y - loc) / scale)
+
+
 def sample_aware(model: WorldModel, key, loc, scale, raw):
     """A sample of p_w(s', r | s, a; d, θ) (reparameterized)."""
     return flows.rnf_sample(

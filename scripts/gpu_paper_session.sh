@@ -6,7 +6,8 @@
 # keeps pallas only if it compiled, its actions match xla's to ACT_TOL (default 0.05) and its median step is
 # at least 5 % faster. The choice is written to $RUN/rollout so that every later command resumes the same run
 # (the checkpoint fingerprint includes the rollout). Then it runs scripts/gpu_paper_run.sh with what is left of
-# CMD_LIMIT (default 560 s). Chain further calls within the machine's warm window until "sweep exit code 0".
+# CMD_LIMIT (default 560 s). Chain further calls within the machine's warm window until "sweep exit code 0";
+# the call that completes the run also writes $OUT/gap_decomposition_gpu.{json,md} from its checkpoints.
 set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
@@ -48,4 +49,11 @@ fi
 R=$(cat "$RUN/rollout")
 LEFT=$(( ${CMD_LIMIT:-560} - ($(date +%s) - T0) - 25 ))
 echo "rollout $R, time limit $LEFT s"
-TIME_LIMIT=$LEFT bash scripts/gpu_paper_run.sh --rollout "$R" "$@"
+TIME_LIMIT=$LEFT bash scripts/gpu_paper_run.sh --rollout "$R" "$@" | tee /tmp/session_run.log
+# once the run is complete, and while its checkpoints are still on this machine: where the light-robust gap
+# comes from, per output dimension (scripts/gap_decomposition.py; about a minute)
+REM=$(( 585 - ($(date +%s) - T0) ))
+if grep -q "sweep exit code 0" /tmp/session_run.log && [ -n "${OUT:-}" ] && [ "$REM" -gt 45 ]; then
+  timeout "$REM" python3 scripts/gap_decomposition.py "$RUN" --out "$OUT/gap_decomposition_gpu.json" 2>&1 \
+    | grep -v -i warn | tail -6
+fi

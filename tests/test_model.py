@@ -42,6 +42,21 @@ def test_aware_equals_marginal_at_identity_flow(setup):
                                  - M.log_prob_marginal(y, loc, scale)))) > 1e-3  # random init: not identity
 
 
+def test_gap_per_dim_sums_to_the_light_robust_gap(setup):
+    wm, params, s, a, d = setup
+    y = jax.random.normal(jax.random.key(5), (8, 4))
+    loc, scale, raw = wm.apply(params, s, a, d)
+    raw = raw + 0.5 * jax.random.normal(jax.random.key(6), raw.shape)  # a clearly non-identity flow
+    per_dim = M.gap_per_dim(wm, y, loc, scale, raw)
+    assert per_dim.shape == (8, 4)
+    gap = M.log_prob_aware(wm, y, loc, scale, raw) - M.log_prob_marginal(y, loc, scale)
+    assert float(jnp.min(jnp.abs(gap))) > 1e-3
+    np.testing.assert_allclose(per_dim.sum(-1), gap, rtol=1e-5, atol=1e-5)
+    # and each dimension is that dimension's own gap: zero where the flow is the identity
+    raw_one = raw.at[:, 1:].set(0.0)
+    np.testing.assert_allclose(M.gap_per_dim(wm, y, loc, scale, raw_one)[:, 1:], 0.0, atol=1e-5)
+
+
 @pytest.mark.parametrize("flow,keeps_mean", [("odd", True), ("transformable", False)])
 def test_rnf_keeps_mean_transformable_does_not(flow, keeps_mean):
     wm = M.WorldModel(obs_dim=1, reward_dim=1, num_bins=6, flow=flow)

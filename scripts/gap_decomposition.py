@@ -1,0 +1,118 @@
+"""Where the light-robust gap comes from: ln p_w(s', r | s, a; d) − ln p_w(s', r | s, a) per output dimension.
+
+Both models are diagonal (the RNF's spline acts on each standardized dimension separately, conditioned on d),
+so the gap of eq:light_robust is exactly a sum over the dimensions of y = [s', r]. This script reopens a sweep's
+run directory (its ``sweep.json`` and the groups' latest checkpoints: parameters and replay buffers), takes the
+last ``--rows`` transitions of every agent's buffer (its most recent data) and writes, per condition, the mean gap
+of each part of the worm's observation (joint angles, velocities, previous action, previous disturbance, root
+states) and of the reward, with the total and the total without the previous-disturbance part.
+
+Why: the observation holds the previous control step's tail torques, which for the tail joints are the
+disturbance itself (app:worm: "the disturbance before one time step ... is also included in the state"), so
+three dimensions of s' equal d. The disturbance-aware model sees d; the marginalized one only its spread.
+
+    python scripts/gap_decomposition.py RUN_OUT [--rows 2000] [--out results/gap_decomposition_<name>.json]
+
+RUN_OUT is a sweep's ``--out`` directory that still holds its checkpoints (a CPU run, or a GPU run before the
+machine goes back).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def per_dim_gap(model, params, batch):
+    """[N, D] per-dimension ln p_aware − ln p_marginal of the rows (s, a, s', r, d) of one agent."""
+    import jax.numpy as jnp
+
+    from lira_jax.model import WorldModel, gap_per_dim
+
+    y = jnp.concatenate([batch.s_next, batch.r], axis=-1)
+    loc, scale = model.apply(params, batch.s, batch.a, method=WorldModel.marginal)
+    raw = model.apply(params, batch.d, method=WorldModel.rnf_params)
+    return gap_per_dim(model, y, loc, scale, raw)
+
+
+def decompose(run_out: str, rows: int):
+    import jax
+    import numpy as np
+
+    import envs.worm as worm
+    from lira_jax import sweep
+    from lira_jax.checkpoint import RunCheckpointer
+
+    resolved = json.load(open(os.path.join(run_out, "sweep.json")))
+    resolved["out"] = run_out  # the directory may have moved since the run
+    out = []
+    for g in sweep.group_setups(resolved):
+        ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint)
+        latest = ckpt.latest_episode()
+        if latest is None:
+            print(f"{g.dir}: no checkpoint, skipped", file=sys.stderr)
+            continue
+        like = g.trainer.init(g.init_keys, g.hypers)
+        agents, buffers, _, _ = ckpt.restore(latest, like.agents, like.buffers)
+        layout = worm.observation_layout(g.task)
+        model = g.agent.learner.model
+        fn = jax.jit(lambda p, b: per_dim_gap(model, p, b))
+        for i, lab in enumerate(g.labels):
+            size, pos = int(buffers.size[i]), int(buffers.pos[i])
+            cap = buffers.data.d.shape[1]  # [agents, capacity, ...]
+            n = min(rows, size)
+            idx = (pos - n + np.arange(n)) % cap  # the most recent n rows
+            batch = jax.tree.map(lambda x: x[i][idx], buffers.data)
+            params = jax.tree.map(lambda x: x[i], agents.lira.params["model"])
+            gap = np.asarray(fn(params, batch)).mean(axis=0)  # [D]
+            parts = {name: float(gap[sl].sum()) for name, sl in layout.items()}
+            parts["reward"] = float(gap[model.obs_dim:].sum())
+            parts["total"] = float(gap.sum())
+            parts["total_without_prev_disturbance"] = parts["total"] - parts["prev_disturbance"]
+            d = np.asarray(batch.d)
+            out.append({**lab, "episode": latest, "rows": n, "dscale": float(d.std(axis=0).mean()),
+                        "prev_disturbance_per_dim": gap[layout["prev_disturbance"]].tolist(), **parts})
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_out")
+    ap.add_argument("--rows", type=int, default=2000)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if not os.path.exists(os.path.join(args.run_out, "sweep.json")):
+        ap.error(f"{args.run_out}: no sweep.json (pass a sweep's --out directory)")
+    if args.rows < 1:
+        ap.error(f"--rows {args.rows}: must be >= 1")
+    import numpy as np
+
+    rows = decompose(args.run_out, args.rows)
+    if not rows:
+        ap.error(f"{args.run_out}: no group with a checkpoint")
+    name = os.path.basename(os.path.normpath(args.run_out))
+    out = args.out or f"results/gap_decomposition_{name}.json"
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w") as f:
+        json.dump({"run": args.run_out, "rows": rows}, f, indent=1)
+    parts = ["joint_angle", "joint_velocity", "prev_action", "prev_disturbance", "root_height", "root_pitch",
+             "root_vx", "root_vz", "root_pitch_velocity", "reward", "total", "total_without_prev_disturbance"]
+    md = [f"# Light-robust gap by output dimension ({args.run_out}, episode {rows[0]['episode']})", "",
+          f"Mean over each agent's last {rows[0]['rows']} stored transitions of ln p(s', r | s, a; d) − "
+          "ln p(s', r | s, a), summed within each part of y = [s', r]; mean over seeds (nats). "
+          "`python scripts/gap_decomposition.py` regenerates it.", "",
+          "| condition | seeds | d scale | " + " | ".join(parts) + " |", "|---" * (len(parts) + 3) + "|"]
+    for cond in dict.fromkeys(r["condition"] for r in rows):
+        rs = [r for r in rows if r["condition"] == cond]
+        md.append(f"| {cond} | {len(rs)} | {np.mean([r['dscale'] for r in rs]):.3f} | "
+                  + " | ".join(f"{np.mean([r[p] for r in rs]):.2f}" for p in parts) + " |")
+    with open(out.replace(".json", ".md"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
