@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import sys
 import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, NamedTuple, Optional
 
 TASKS = ("tail2", "tail3", "tail4")
 BACKENDS = ("auto", "mujoco", "mjx")
@@ -248,21 +249,38 @@ def _backends(args_backend, args_eval_backend):
     return train_b, eval_b
 
 
-def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True,
-        time_limit: Optional[float] = None):
+class GroupSetup(NamedTuple):
+    """Everything one group of a sweep needs, as ``run`` builds it (also for tools that reopen a run)."""
+
+    task: str
+    name: str
+    dir: str
+    agent: Any
+    trainer: Any
+    env: Any
+    env_eval: Any
+    labels: list
+    hypers: Any
+    init_keys: Any
+    run_keys: Any
+    eval_keys: Any
+    fingerprint: dict
+    mesh: Any
+
+
+def settings_of(resolved: dict) -> Preset:
+    return Preset(**resolved["settings"])
+
+
+def group_setups(resolved: dict):
+    """Yield a :class:`GroupSetup` per (task, group) of a resolved sweep config (``sweep.json``), in run order."""
     import jax
-    import numpy as np
 
     import envs.worm as worm
     from lira_jax import agent as agent_lib
-    from lira_jax import evaluate, lira, mpc, train
+    from lira_jax import lira, mpc, train
 
-    s = Preset(**resolved["settings"])
-    deadline = None if time_limit is None else time.perf_counter() + time_limit
-    jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
-    out = resolved["out"]
-    os.makedirs(out, exist_ok=True)
-    train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
+    s = settings_of(resolved)
     train_b, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
     collect = "host" if train_b == "mujoco" else "jit"
     # unrolled planner loops: the same plans, ~10 % less time per control step on an H100
@@ -272,8 +290,6 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
                              collect=collect, checkpoint_every=s.checkpoint_every)
-    device = jax.devices()[0]
-    summary = {}
     for task in resolved["tasks"]:
         def make_env(backend):
             threads = resolved.get("threads")
@@ -284,9 +300,7 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
         overrides = worm.normalization(task) if resolved.get("normalize", True) else {}
         groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size,
                            **overrides)
-        task_dir = os.path.join(out, task)
         for gname, members in groups.items():
-            gdir = os.path.join(task_dir, gname)
             labels, hypers = [], []
             for c, cfg in members:
                 offset = resolved.get("seed_offset", 0)
@@ -311,43 +325,78 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
                   "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
                             if k not in ("episodes", "checkpoint_every", "buffer_capacity")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"], "rollout": rollout}
-            t0 = time.perf_counter()
-            try:
-                state, history = train.run_group(
-                    trainer, labels=labels, hypers=lira.stack_hypers(hypers),
-                    init_keys=init_keys, run_keys=run_keys, run_dir=gdir, config=fp,
-                    resume=resume, progress=progress, desc=f"{task}/{gname} ({len(labels)} agents)",
-                    deadline=deadline, tensorboard=resolved.get("tensorboard", False))
-            finally:  # one line per invocation: the wall time of a run resumed across jobs adds up
-                if os.path.isdir(gdir):
-                    train.append_jsonl(os.path.join(gdir, "invocations.jsonl"), [{
-                        "wall_s": time.perf_counter() - t0, "device": device.device_kind,
-                        "platform": device.platform, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}])
-            wall_train = sum(r["wall_s"] for r in train.read_jsonl(os.path.join(gdir, "invocations.jsonl")))
-            timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
-                      "agents": len(labels), "collect": collect,
-                      "devices_used": 1 if mesh is None else int(mesh.devices.size)}
-            eval_path = os.path.join(gdir, "eval.json")
-            if do_eval and not (resume and os.path.exists(eval_path)):
-                if deadline is not None and deadline - time.perf_counter() < resolved.get("eval_reserve", 0.0):
-                    # training is complete and checkpointed; the evaluation runs on --resume
-                    raise train.TimeLimitReached(s.episodes)
-                t1 = time.perf_counter()
-                ev_collect = "host" if eval_b == "mujoco" else "jit"
-                evaluator = train.make_evaluator(agent, env_eval, s.episode_length, ev_collect, mesh=mesh)
-                dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
-                                                   s.episode_length, env.disturbance_size)
-                returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
-                                                   state.agents.lira.hyper, dists, eval_keys)
-                timing["eval_wall_s"] = time.perf_counter() - t1
-                train.write_json_atomic(eval_path, {
-                    "labels": labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},
-                    "trials": s.eval_trials, "episode_length": s.episode_length, "timing": timing})
-            summary[f"{task}/{gname}"] = timing
+            yield GroupSetup(task=task, name=gname, dir=os.path.join(resolved["out"], task, gname), agent=agent,
+                             trainer=trainer, env=env, env_eval=env_eval, labels=labels,
+                             hypers=lira.stack_hypers(hypers), init_keys=init_keys, run_keys=run_keys,
+                             eval_keys=eval_keys, fingerprint=fp, mesh=mesh)
+
+
+def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True,
+        time_limit: Optional[float] = None):
+    import jax
+
+    from lira_jax import train
+
+    s = settings_of(resolved)
+    deadline = None if time_limit is None else time.perf_counter() + time_limit
+    jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
+    out = resolved["out"]
+    os.makedirs(out, exist_ok=True)
+    train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
+    device = jax.devices()[0]
+    summary = {}
+    for task, setups in itertools.groupby(group_setups(resolved), key=lambda g: g.task):
+        for g in setups:
+            summary[f"{task}/{g.name}"] = _run_one(g, resolved, s, resume, progress, do_eval, deadline, device)
         if do_report:
             from lira_jax import report
-            report.write_summary(task_dir)
+            report.write_summary(os.path.join(out, task))
     return summary
+
+
+def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: bool, do_eval: bool,
+             deadline, device) -> dict:
+    """Train (or resume) one group, then test it; returns its timing."""
+    import jax
+    import numpy as np
+
+    from lira_jax import evaluate, train
+
+    _, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
+    gdir = g.dir
+    t0 = time.perf_counter()
+    try:
+        state, history = train.run_group(
+            g.trainer, labels=g.labels, hypers=g.hypers,
+            init_keys=g.init_keys, run_keys=g.run_keys, run_dir=gdir, config=g.fingerprint,
+            resume=resume, progress=progress, desc=f"{g.task}/{g.name} ({len(g.labels)} agents)",
+            deadline=deadline, tensorboard=resolved.get("tensorboard", False))
+    finally:  # one line per invocation: the wall time of a run resumed across jobs adds up
+        if os.path.isdir(gdir):
+            train.append_jsonl(os.path.join(gdir, "invocations.jsonl"), [{
+                "wall_s": time.perf_counter() - t0, "device": device.device_kind,
+                "platform": device.platform, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}])
+    wall_train = sum(r["wall_s"] for r in train.read_jsonl(os.path.join(gdir, "invocations.jsonl")))
+    timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
+              "agents": len(g.labels), "collect": g.trainer.config.collect,
+              "devices_used": 1 if g.mesh is None else int(g.mesh.devices.size)}
+    eval_path = os.path.join(gdir, "eval.json")
+    if do_eval and not (resume and os.path.exists(eval_path)):
+        if deadline is not None and deadline - time.perf_counter() < resolved.get("eval_reserve", 0.0):
+            # training is complete and checkpointed; the evaluation runs on --resume
+            raise train.TimeLimitReached(s.episodes)
+        t1 = time.perf_counter()
+        ev_collect = "host" if eval_b == "mujoco" else "jit"
+        evaluator = train.make_evaluator(g.agent, g.env_eval, s.episode_length, ev_collect, mesh=g.mesh)
+        dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
+                                           s.episode_length, g.env.disturbance_size)
+        returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
+                                           state.agents.lira.hyper, dists, g.eval_keys)
+        timing["eval_wall_s"] = time.perf_counter() - t1
+        train.write_json_atomic(eval_path, {
+            "labels": g.labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},
+            "trials": s.eval_trials, "episode_length": s.episode_length, "timing": timing})
+    return timing
 
 
 def main(argv=None):
