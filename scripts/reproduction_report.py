@@ -1,12 +1,12 @@
 """Regenerate results/REPRODUCTION.md: the paper's worm results against ours, claim by claim (issue 6).
 
 Reads task directories of sweeps (each ``<dir>/<group>/metrics.jsonl[.gz]`` + ``eval.json``), e.g. the
-committed ``results/tail3_paper80``, and writes the side-by-side tables, every qualitative claim of the
+committed ``results/tail3_paper/tail3``, and writes the side-by-side tables, every qualitative claim of the
 paper with our evidence and a verdict computed by the explicit rule printed next to it, and the compute
 cost. Claims whose runs are missing say "not run". The investigation notes in
 ``docs/reproduction_notes.md`` are appended verbatim.
 
-    python scripts/reproduction_report.py [--runs results/tail3_paper80 ...] [--out results/REPRODUCTION.md]
+    python scripts/reproduction_report.py [--runs results/tail3_paper/tail3 ...] [--out results/REPRODUCTION.md]
 """
 from __future__ import annotations
 
@@ -71,10 +71,15 @@ def claims(runs):
         conservative = all(f[0] < o for o in others)
         useful = f[0] > 0.25 * max(others) if others else False
         verdict = "holds" if keeps and conservative and useful else ("partly" if conservative else "does not hold")
+        fr = [r for r in t3["rows"] if r["condition"] == "full"]
+        last = max(r["episode"] for r in fr)
+        tail = [r["score"] for r in fr if r["episode"] > 0.9 * last]
+        peak = max(np.mean([r["score"] for r in fr if r["episode"] == e]) for e in range(1, last + 1))
         out.append(("Full keeps its performance but is conservative under the nominal noise",
                     f"Tail3 Full: nominal {f[0]:.0f}, k=3 {f[1]:.0f}, k=6 {f[2]:.0f}; the other conditions' "
-                    f"nominal scores {', '.join(f'{o:.0f}' for o in others)}. Full barely moves the worm "
-                    f"(its training scores stay near 0 for all 80 episodes)", verdict,
+                    f"nominal scores {', '.join(f'{o:.0f}' for o in others)}. Full's training score over the "
+                    f"last 10 % of its {last} episodes averages {np.mean(tail):.0f} (seed-mean peak "
+                    f"{peak:.0f})", verdict,
                     "holds if Full's k=6 score is within 20 % of its nominal one, below the others' nominal "
                     "scores, and still more than a quarter of the best (a working but conservative policy); "
                     "'partly' if only conservative"))
@@ -193,7 +198,7 @@ def write(runs, out_path, notes_path):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", nargs="+", default=["results/tail3_paper80"])
+    ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
     ap.add_argument("--notes", default="docs/reproduction_notes.md")
     args = ap.parse_args()
