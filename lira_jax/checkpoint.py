@@ -57,7 +57,7 @@ def _trim_buffers(buffers: buffer_lib.Buffer):
     n = int(sizes.max()) if sizes.size else 0
     data = jax.tree.map(lambda x: np.asarray(jax.device_get(x[:, :max(n, 1)])), buffers.data)
     return {"data": serialization.to_state_dict(data), "size": sizes, "pos": np.asarray(buffers.pos),
-            "capacity": np.asarray(_ring_capacity(buffers))}
+            "ring_capacity": np.asarray(_ring_capacity(buffers))}
 
 
 def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
@@ -67,7 +67,13 @@ def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
     cap = _ring_capacity(like)
     size = np.asarray(saved["size"])
     pos = np.asarray(saved["pos"])
-    old_cap = int(saved.get("capacity", cap))
+    if "ring_capacity" in saved:
+        old_cap = int(saved["ring_capacity"])
+    else:
+        # written before the ring capacity was stored correctly ("capacity" held the number of agents): a
+        # full ring (pos != size) shows the old capacity as its size; with none full the rows are in order
+        full = pos != size
+        old_cap = int(size[full].max()) if np.any(full) else cap
     rows = serialization.from_state_dict(jax.tree.map(lambda x: np.asarray(x[:, :1]), data_like),
                                          saved["data"])
     if old_cap != cap:

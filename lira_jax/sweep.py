@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import json
 import os
 import sys
@@ -272,8 +271,9 @@ def settings_of(resolved: dict) -> Preset:
     return Preset(**resolved["settings"])
 
 
-def group_setups(resolved: dict):
-    """Yield a :class:`GroupSetup` per (task, group) of a resolved sweep config (``sweep.json``), in run order."""
+def group_setups(resolved: dict, tasks=None):
+    """Yield a :class:`GroupSetup` per (task, group) of a resolved sweep config (``sweep.json``), in run order;
+    ``tasks``: only these (default: all of the config's)."""
     import jax
 
     import envs.worm as worm
@@ -290,7 +290,7 @@ def group_setups(resolved: dict):
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
                              collect=collect, checkpoint_every=s.checkpoint_every)
-    for task in resolved["tasks"]:
+    for task in (resolved["tasks"] if tasks is None else tasks):
         def make_env(backend):
             threads = resolved.get("threads")
             return worm.make(task, backend, **({"nthread": threads} if threads and backend == "mujoco" else {}))
@@ -345,8 +345,9 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
     device = jax.devices()[0]
     summary = {}
-    for task, setups in itertools.groupby(group_setups(resolved), key=lambda g: g.task):
-        for g in setups:
+    for task in resolved["tasks"]:
+        # one task at a time: its report is written before the next task's groups are built
+        for g in group_setups(resolved, tasks=[task]):
             summary[f"{task}/{g.name}"] = _run_one(g, resolved, s, resume, progress, do_eval, deadline, device)
         if do_report:
             from lira_jax import report

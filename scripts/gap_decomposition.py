@@ -48,6 +48,7 @@ def decompose(run_out: str, rows: int):
 
     resolved = json.load(open(os.path.join(run_out, "sweep.json")))
     resolved["out"] = run_out  # the directory may have moved since the run
+    jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
     out = []
     for g in sweep.group_setups(resolved):
         ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint)
@@ -57,6 +58,7 @@ def decompose(run_out: str, rows: int):
             continue
         like = g.trainer.init(g.init_keys, g.hypers)
         agents, buffers, _, _ = ckpt.restore(latest, like.agents, like.buffers)
+        ckpt.close()
         layout = worm.observation_layout(g.task)
         model = g.agent.learner.model
         fn = jax.jit(lambda p, b: per_dim_gap(model, p, b))

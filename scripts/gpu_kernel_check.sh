@@ -14,7 +14,7 @@ if [ ! -d /tmp/site/mujoco ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-O=/tmp/kernel_out; mkdir -p "$O"
+O=/tmp/kernel_out; rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
 nvidia-smi -L
 python3 scripts/bench_kernel.py --blocks 32 64 128 --warps 4 8 --out "$O/bench_kernel_gpu.json" 2>&1 \
   | tee "$O/bench_kernel.log" | grep -v -i warn | tail -9
@@ -40,4 +40,5 @@ for r in xla pallas; do
     --out "$O/bench_episode_$r.json" 2>&1 | tee "$O/bench_episode_$r.log" | grep -v -i warn | grep "^| host" | tail -2
 done
 ls -la "$O"
-[ -n "${OUT:-}" ] && tar czf "$OUT/kernel_check.tgz" -C "$O" .
+if [ -n "${OUT:-}" ]; then tar czf "$OUT/kernel_check.tgz" -C "$O" .; fi
+exit 0

@@ -17,8 +17,9 @@ if [ ! -d /tmp/site/mujoco ]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-O=/tmp/session_out; mkdir -p "$O"  # packed into $OUT/rollout_choice.tgz (at most 8 files come back)
+O=/tmp/session_out  # packed into $OUT/rollout_choice.tgz (at most 8 files come back)
 if [ ! -f "$RUN/rollout" ]; then
+  rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
   for r in xla pallas; do
     # the whole log comes back (bp_<rollout>.log): a failure must say why
     timeout 150 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
@@ -38,22 +39,23 @@ try:
     why = f"policy step xla {x:.2f} ms, pallas {p:.2f} ms, executed actions max |diff| {d:.3g}"
     if d <= tol and p <= 0.95 * x:
         choice = "pallas"
-except Exception as e:  # pallas did not compile or run here
-    why = f"pallas case failed: {e!r}"
+except Exception as e:  # a benchmark did not compile or run here (see bp_<rollout>.log)
+    why = f"a policy-step benchmark failed: {e!r}"
 print(f"rollout: {choice} ({why})")
 open(dest, "w").write(choice + "\n")
 json.dump(dict(choice=choice, why=why), open(f"{o}/rollout_choice.json", "w"))
 PY
   [ -n "${OUT:-}" ] && tar czf "$OUT/rollout_choice.tgz" -C "$O" .
 fi
-R=$(cat "$RUN/rollout")
+R=$(cat "$RUN/rollout" 2>/dev/null || echo xla)
 LEFT=$(( ${CMD_LIMIT:-560} - ($(date +%s) - T0) - 25 ))
 echo "rollout $R, time limit $LEFT s"
 TIME_LIMIT=$LEFT bash scripts/gpu_paper_run.sh --rollout "$R" "$@" | tee /tmp/session_run.log
 # once the run is complete, and while its checkpoints are still on this machine: where the light-robust gap
 # comes from, per output dimension (scripts/gap_decomposition.py; about a minute)
-REM=$(( 585 - ($(date +%s) - T0) ))
+REM=$(( ${CMD_LIMIT:-560} + 25 - ($(date +%s) - T0) ))
 if grep -q "sweep exit code 0" /tmp/session_run.log && [ -n "${OUT:-}" ] && [ "$REM" -gt 45 ]; then
   timeout "$REM" python3 scripts/gap_decomposition.py "$RUN" --out "$OUT/gap_decomposition_gpu.json" 2>&1 \
     | grep -v -i warn | tail -6
+  echo "gap_decomposition exit code ${PIPESTATUS[0]} (124: out of time)"
 fi

@@ -93,3 +93,22 @@ def test_checkpoint_relays_agents_rings_oldest_first_into_a_larger_capacity(tmp_
     np.testing.assert_array_equal(grown.size, [6, 6, 6])
     np.testing.assert_array_equal(grown.data["id"][:, 5], [50, 50, 50])
     np.testing.assert_array_equal(grown.data["id"][0, :5], np.arange(first - 5, first))
+
+
+def test_checkpoint_written_before_the_ring_capacity_fix_restores_exactly():
+    """Checkpoints of earlier versions stored the number of agents as "capacity": a wrapped ring restored into
+    the same capacity must stay exactly as saved (bitwise resume), and into a larger one be re-laid."""
+    from lira_jax.checkpoint import _trim_buffers, _untrim_buffers
+
+    example = {"id": jnp.int32(0), "x": jnp.zeros(2)}
+    buf = jax.vmap(lambda _: B.init(5, example))(jnp.arange(3))
+    for start, n in ((0, 5), (5, 2)):
+        buf = jax.vmap(B.add)(buf, jax.vmap(lambda _: _rows(start, n))(jnp.arange(3)))
+    saved = _trim_buffers(buf)
+    saved["capacity"] = saved.pop("ring_capacity") * 0 + 3  # the old format: the agent count
+    same = _untrim_buffers(saved, jax.vmap(lambda _: B.init(5, example))(jnp.arange(3)))
+    np.testing.assert_array_equal(same.pos, buf.pos)
+    np.testing.assert_array_equal(same.data["id"], buf.data["id"])
+    larger = _untrim_buffers(saved, jax.vmap(lambda _: B.init(8, example))(jnp.arange(3)))
+    np.testing.assert_array_equal(larger.pos, [5, 5, 5])
+    np.testing.assert_array_equal(larger.data["id"][:, :5], np.tile(np.arange(2, 7), (3, 1)))
