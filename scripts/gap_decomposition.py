@@ -69,11 +69,15 @@ def decompose(run_out: str, rows: int):
             idx = (pos - n + np.arange(n)) % cap  # the most recent n rows
             batch = jax.tree.map(lambda x: x[i][idx], buffers.data)
             params = jax.tree.map(lambda x: x[i], agents.lira.params["model"])
-            gap = np.asarray(fn(params, batch)).mean(axis=0)  # [D]
+            per_sample = np.asarray(fn(params, batch))  # [n, D]
+            totals = per_sample.sum(axis=1)
+            gap = per_sample.mean(axis=0)  # [D]
             parts = {name: float(gap[sl].sum()) for name, sl in layout.items()}
             parts["reward"] = float(gap[model.obs_dim:].sum())
             parts["total"] = float(gap.sum())
             parts["total_without_prev_disturbance"] = parts["total"] - parts["prev_disturbance"]
+            # the slack's ε-insensitive loss tracks a median of the per-sample gap, λ's update its mean
+            parts["total_median"] = float(np.median(totals))
             d = np.asarray(batch.d)
             out.append({**lab, "episode": latest, "rows": n, "dscale": float(d.std(axis=0).mean()),
                         "prev_disturbance_per_dim": gap[layout["prev_disturbance"]].tolist(), **parts})
@@ -101,10 +105,12 @@ def main():
     with open(out, "w") as f:
         json.dump({"run": args.run_out, "rows": rows}, f, indent=1)
     parts = ["joint_angle", "joint_velocity", "prev_action", "prev_disturbance", "root_height", "root_pitch",
-             "root_vx", "root_vz", "root_pitch_velocity", "reward", "total", "total_without_prev_disturbance"]
+             "root_vx", "root_vz", "root_pitch_velocity", "reward", "total", "total_without_prev_disturbance",
+             "total_median"]
     md = [f"# Light-robust gap by output dimension ({args.run_out}, episode {rows[0]['episode']})", "",
           f"Mean over each agent's last {rows[0]['rows']} stored transitions of ln p(s', r | s, a; d) − "
           "ln p(s', r | s, a), summed within each part of y = [s', r]; mean over seeds (nats). "
+          "`total_median`: the median over the transitions of the per-sample total. "
           "`python scripts/gap_decomposition.py` regenerates it.", "",
           "| condition | seeds | d scale | " + " | ".join(parts) + " |", "|---" * (len(parts) + 3) + "|"]
     for cond in dict.fromkeys(r["condition"] for r in rows):
