@@ -100,6 +100,10 @@ def parse_args(argv=None):
                    help="the planner's model rollout: 'xla' (default), 'pallas' (one fused GPU kernel per planner "
                         "iteration, lira_jax.kernels; experimental, GPU only), 'pallas-interpret' (that kernel "
                         "through the Pallas interpreter: slow, for checks on a CPU)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="override a LiRAConfig field for every condition, e.g. --set rho=1.0 or, for the paper's "
+                        "lower bound of rho, --conditions nominal --set lam=0.0 (repeatable; values: numbers, inf, "
+                        "none, true/false, or text; recorded in sweep.json and the checkpoint fingerprint)")
     p.add_argument("--no-normalize", action="store_true",
                    help="feed raw states to the networks (the paper; default: fixed per-dimension data "
                         "statistics normalize inputs and outputs, docs/deviations.md)")
@@ -140,6 +144,7 @@ def validate(args) -> None:
     if len(set(conds)) != len(conds):
         raise UsageError(f"--conditions: duplicates in {args.conditions!r}")
     args.conditions = conds
+    args.overrides = parse_overrides(args.overrides, conds)
     if args.preset not in PRESETS:
         raise UsageError(f"--preset {args.preset!r}: allowed {', '.join(PRESETS)}")
     for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads"):
@@ -181,6 +186,50 @@ def validate(args) -> None:
         raise UsageError(f"--out {args.out!r}: {probe!r} is not writable")
 
 
+# fields fixed by the task and the normalization, never set from the command line
+_NOT_SETTABLE = ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "input_shift", "input_scale",
+                 "output_scale")
+
+
+def _parse_value(text: str):
+    low = text.strip().lower()
+    if low in ("none", "null"):
+        return None
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("inf", "+inf", "-inf"):
+        return float(low)
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_overrides(items, conditions) -> dict:
+    """``["rho=1.0", ...]`` → ``{"rho": 1.0}``, checked against LiRAConfig for every condition (UsageError)."""
+    from lira_jax import lira
+
+    out: dict = {}
+    fields = {f.name for f in dataclasses.fields(lira.LiRAConfig)}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise UsageError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set rho=1.0")
+        if name in _NOT_SETTABLE or name not in fields:
+            allowed = sorted(fields - set(_NOT_SETTABLE))
+            raise UsageError(f"--set {name}: not a settable LiRAConfig field; allowed: {', '.join(allowed)}")
+        out[name] = _parse_value(value)
+    for c in conditions:  # the config validates its fields (ranges, combinations) without compiling anything
+        try:
+            lira.preset(c, 26, 4, 3, **out)
+        except (ValueError, TypeError) as e:
+            raise UsageError(f"--set {', '.join(items)} with condition {c}: {e}")
+    return out
+
+
 def resolve(args) -> dict:
     """The full settings of this invocation (JSON-able)."""
     pre = PRESETS[args.preset]
@@ -198,7 +247,8 @@ def resolve(args) -> dict:
             "eval_backend": args.eval_backend, "out": args.out,
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
             "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
-            "threads": args.threads, "eval_reserve": args.eval_reserve, "rollout": args.rollout}
+            "threads": args.threads, "eval_reserve": args.eval_reserve, "rollout": args.rollout,
+            "lira_overrides": args.overrides}
 
 
 def agent_keys(seed: int, labels):
@@ -298,6 +348,7 @@ def group_setups(resolved: dict, tasks=None):
         env = make_env(train_b)
         env_eval = env if eval_b == train_b else make_env(eval_b)
         overrides = worm.normalization(task) if resolved.get("normalize", True) else {}
+        overrides.update(resolved.get("lira_overrides") or {})
         groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size,
                            **overrides)
         for gname, members in groups.items():

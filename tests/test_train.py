@@ -229,11 +229,30 @@ def test_cli_rejects_bad_arguments_before_compiling(capsys):
     for bad, needle in ((["--task", "tail5"], "--task"), (["--conditions", "nominal,adv"], "unknown adv"),
                         (["--seeds", "0"], "--seeds"), (["--preset", "huge"], "--preset"),
                         (["--backend", "gpu"], "--backend"), (["--conditions", "full,full"], "duplicates"),
-                        (["--threads", "0"], "--threads")):
+                        (["--threads", "0"], "--threads"), (["--set", "bogus=1"], "not a settable"),
+                        (["--set", "rho=-1"], "LiRAConfig.rho"), (["--set", "rho"], "FIELD=VALUE"),
+                        (["--set", "obs_dim=3"], "not a settable")):
         with pytest.raises(SystemExit) as e:
             sweep.parse_args(bad)
         assert e.value.code == 2
         assert needle in capsys.readouterr().err
+
+
+def test_set_overrides_a_field_of_every_condition_and_is_part_of_the_fingerprint(tmp_path, cache_dir):
+    """--set lam=0.0 on Nominal: the prior adversary with λ fixed to 0 (the paper's lower bound of ρ: the RNF
+    is learned at the nominal noise). The override reaches the agents, is recorded, and a resume with another
+    value is refused."""
+    from lira_jax.checkpoint import ConfigMismatchError
+
+    out = tmp_path / "set"
+    _sweep(out, "--conditions", "nominal", "--set", "lam=0.0", "--no-eval", "--no-report", episodes=1)
+    rows = _rows(out)
+    assert {r["condition"] for r in rows} == {"nominal"} and all(r["lambda"] == 0.0 for r in rows)
+    with open(os.path.join(out, "sweep.json")) as f:
+        assert json.load(f)["lira_overrides"] == {"lam": 0.0}
+    with pytest.raises(ConfigMismatchError, match="lam"):
+        _sweep(out, "--conditions", "nominal", "--set", "lam=0.5", "--resume", "--no-eval", "--no-report",
+               episodes=2)
 
 
 def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path, cache_dir):
