@@ -31,6 +31,12 @@ class Buffer:
         return jax.tree.leaves(self.data)[0].shape[0]
 
 
+def stacked_capacity(buffers: Buffer) -> int:
+    """Rows per ring of stacked buffers (leaves [agents, capacity, ...], as a training group holds them);
+    ``Buffer.capacity`` is the leading axis, which there is the agents'."""
+    return int(jax.tree.leaves(buffers.data)[0].shape[1])
+
+
 def init(capacity: int, example) -> Buffer:
     """An empty buffer of ``capacity`` rows shaped like ``example`` (a pytree of one row)."""
     if not isinstance(capacity, int) or capacity < 1:

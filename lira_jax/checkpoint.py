@@ -45,26 +45,20 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
     return out
 
 
-def _ring_capacity(buffers: buffer_lib.Buffer) -> int:
-    """Rows per ring of stacked buffers (leaves [agents, capacity, ...]); ``Buffer.capacity`` is the leading
-    axis, which here is the agents'."""
-    return int(jax.tree.leaves(buffers.data)[0].shape[1])
-
-
 def _trim_buffers(buffers: buffer_lib.Buffer):
     """Host copy of the buffers with only the filled rows (rows [0, size) while not yet wrapped)."""
     sizes = np.asarray(jax.device_get(buffers.size))
     n = int(sizes.max()) if sizes.size else 0
     data = jax.tree.map(lambda x: np.asarray(jax.device_get(x[:, :max(n, 1)])), buffers.data)
     return {"data": serialization.to_state_dict(data), "size": sizes, "pos": np.asarray(buffers.pos),
-            "ring_capacity": np.asarray(_ring_capacity(buffers))}
+            "ring_capacity": np.asarray(buffer_lib.stacked_capacity(buffers))}
 
 
 def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
     """Rebuild full-capacity buffers. Same capacity: exact. Another capacity (a run extended with more
     episodes): rows are re-laid oldest-first, which needs every agent's rows to fit."""
     data_like = like.data
-    cap = _ring_capacity(like)
+    cap = buffer_lib.stacked_capacity(like)
     size = np.asarray(saved["size"])
     pos = np.asarray(saved["pos"])
     if "ring_capacity" in saved:

@@ -130,7 +130,7 @@ def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 
         raise ValueError(f"block={block}: must be a power of two >= 16")
     n, horizon, m = actions.shape
     p = pack(model, params)
-    sp, hp, mp = p["w1s"].shape[0], p["w1s"].shape[1], p["w1a"].shape[0]
+    sp, mp = p["w1s"].shape[0], p["w1a"].shape[0]
     if m > mp:
         raise ValueError(f"actions have {m} dims, the model's first layer takes {mp}")
     n_pad = -(-n // block) * block

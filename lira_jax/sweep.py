@@ -308,6 +308,7 @@ class GroupSetup(NamedTuple):
     trainer: Any
     env: Any
     env_eval: Any
+    eval_collect: str  # "host" (native MuJoCo) or "jit" (MJX) for the test episodes
     labels: list
     hypers: Any
     init_keys: Any
@@ -377,7 +378,8 @@ def group_setups(resolved: dict, tasks=None):
                             if k not in ("episodes", "checkpoint_every", "buffer_capacity")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"], "rollout": rollout}
             yield GroupSetup(task=task, name=gname, dir=os.path.join(resolved["out"], task, gname), agent=agent,
-                             trainer=trainer, env=env, env_eval=env_eval, labels=labels,
+                             trainer=trainer, env=env, env_eval=env_eval,
+                             eval_collect="host" if eval_b == "mujoco" else "jit", labels=labels,
                              hypers=lira.stack_hypers(hypers), init_keys=init_keys, run_keys=run_keys,
                              eval_keys=eval_keys, fingerprint=fp, mesh=mesh)
 
@@ -414,7 +416,6 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
 
     from lira_jax import evaluate, train
 
-    _, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
     gdir = g.dir
     t0 = time.perf_counter()
     try:
@@ -438,8 +439,7 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
             # training is complete and checkpointed; the evaluation runs on --resume
             raise train.TimeLimitReached(s.episodes)
         t1 = time.perf_counter()
-        ev_collect = "host" if eval_b == "mujoco" else "jit"
-        evaluator = train.make_evaluator(g.agent, g.env_eval, s.episode_length, ev_collect, mesh=g.mesh)
+        evaluator = train.make_evaluator(g.agent, g.env_eval, s.episode_length, g.eval_collect, mesh=g.mesh)
         dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
                                            s.episode_length, g.env.disturbance_size)
         returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,

@@ -43,6 +43,7 @@ def decompose(run_out: str, rows: int):
     import numpy as np
 
     import envs.worm as worm
+    from lira_jax import buffer as buffer_lib
     from lira_jax import sweep
     from lira_jax.checkpoint import RunCheckpointer
 
@@ -64,7 +65,7 @@ def decompose(run_out: str, rows: int):
         fn = jax.jit(lambda p, b: per_dim_gap(model, p, b))
         for i, lab in enumerate(g.labels):
             size, pos = int(buffers.size[i]), int(buffers.pos[i])
-            cap = buffers.data.d.shape[1]  # [agents, capacity, ...]
+            cap = buffer_lib.stacked_capacity(buffers)
             n = min(rows, size)
             idx = (pos - n + np.arange(n)) % cap  # the most recent n rows
             batch = jax.tree.map(lambda x: x[i][idx], buffers.data)
