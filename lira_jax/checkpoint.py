@@ -97,7 +97,11 @@ def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
 class RunCheckpointer:
     """Save / restore the state of one training group in ``directory`` (orbax CheckpointManager)."""
 
-    def __init__(self, directory: str, config: dict, keep: int = 2):
+    def __init__(self, directory: str, config: dict, keep: int = 2, async_save: bool = True):
+        """``async_save``: ``save`` returns once the state is copied to host memory and orbax writes it in a
+        background thread (a 0.4 GB checkpoint costs ≈ 2 s to write: 40 of them were ≈ 80 s of the Tail3
+        paper run). Orbax commits a checkpoint atomically when its write has finished, so a run killed
+        mid-write resumes from the one before. ``wait`` (and ``close``) blocks until the write is done."""
         # orbax refuses relative paths (tensorstore kvstore specs are absolute); a user's --out may be relative
         directory = os.path.abspath(os.fspath(directory))
         self.directory = directory
@@ -106,7 +110,7 @@ class RunCheckpointer:
         self._mgr = ocp.CheckpointManager(
             directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                                 enable_async_checkpointing=False),
+                                                 enable_async_checkpointing=async_save),
             item_names=("state", "buffers", "meta"))
 
     def latest_episode(self) -> Optional[int]:
@@ -123,15 +127,23 @@ class RunCheckpointer:
                 + ". Use a new --out directory, or rerun with the original settings.")
         return meta
 
-    def save(self, episode: int, state, buffers: buffer_lib.Buffer, key, history: list, extra=None):
-        """Save after ``episode`` episodes; ``state`` is any pytree of arrays (typed keys not allowed)."""
+    def save(self, episode: int, state, buffers: buffer_lib.Buffer, key, history: list, extra=None,
+             wait: bool = False):
+        """Save after ``episode`` episodes; ``state`` is any pytree of arrays (typed keys not allowed).
+        Everything is copied to host memory before this returns (the caller may go on changing ``history``);
+        with ``async_save`` the write continues in the background unless ``wait``."""
         tree = serialization.to_state_dict(jax.device_get(state))
         meta = {"fingerprint": self.fingerprint, "config": json.loads(json.dumps(self.config, default=str)),
                 "episode": int(episode), "key_data": np.asarray(jax.random.key_data(key)).tolist(),
-                "history": history, "extra": extra or {}}
+                "history": [dict(row) for row in history], "extra": dict(extra or {})}
         self._mgr.save(int(episode), args=ocp.args.Composite(
             state=ocp.args.StandardSave(tree), buffers=ocp.args.StandardSave(_trim_buffers(buffers)),
             meta=ocp.args.JsonSave(meta)), force=True)
+        if wait:
+            self.wait()
+
+    def wait(self):
+        """Block until a background write has been committed."""
         self._mgr.wait_until_finished()
 
     def restore(self, episode: int, state_like, buffers_like: buffer_lib.Buffer):
@@ -146,4 +158,5 @@ class RunCheckpointer:
         return state, buffers, key, meta
 
     def close(self):
+        self._mgr.wait_until_finished()
         self._mgr.close()

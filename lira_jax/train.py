@@ -556,7 +556,10 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                 writer.flush()
             out_of_time = deadline is not None and time.perf_counter() > deadline
             if (ep + 1) % cfg.checkpoint_every == 0 or ep + 1 == cfg.episodes or out_of_time:
-                ckpt.save(ep + 1, state.agents, state.buffers, run_keys, history)
+                # written in the background while the next episode runs; the last one (and the one before a
+                # deadline stop) is complete before this returns
+                ckpt.save(ep + 1, state.agents, state.buffers, run_keys, history,
+                          wait=out_of_time or ep + 1 == cfg.episodes)
             if out_of_time and ep + 1 < cfg.episodes:
                 raise TimeLimitReached(ep + 1)
             if bar is not None:

@@ -184,7 +184,7 @@ def test_checkpoint_relative_directory(trained, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     ck = RunCheckpointer(os.path.join("runs", "ck"), {"task": "quadruped-test"})
     assert ck.directory == os.path.join(str(tmp_path), "runs", "ck")
-    ck.save(1, state, QL.as_group(buf), jax.random.key(7), history)
+    ck.save(1, state, QL.as_group(buf), jax.random.key(7), history, wait=True)  # saves are asynchronous
     assert ck.latest_episode() == 1 and os.path.isdir(tmp_path / "runs" / "ck" / "1")
     got, _, _, _ = ck.restore(1, L.init(jax.random.key(99)), QL.as_group(L.buffer_init(512)))
     ck.close()
