@@ -6,7 +6,7 @@
 #      executed actions (their largest difference is printed);
 #   2. a device trace of the pallas step (kernels per call, busy vs span), appended to the xla profile;
 #   3. one training episode, 36 agents, xla vs pallas (collection and learning seconds).
-# Results, with every step's whole log (<step>.log), packed into $OUT/kernel_check.tgz (at most 8 files come back):
+# Every step has a timeout (a compile that hangs must not eat the command). Results, with every step's whole log (<step>.log), packed into $OUT/kernel_check.tgz (at most 8 files come back):
 # bench_kernel_gpu.{json,md}, bp_<rollout>.{json,md}, act_<rollout>.npz, profile_policy_gpu.{jsonl,md},
 # bench_episode_<rollout>.{json,md}.
 set -u
@@ -15,12 +15,15 @@ if [ ! -d /tmp/site/mujoco ]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 O=/tmp/kernel_out; rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
+pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/kernel_check.tgz" -C "$O" .; fi; }  # after every step
 nvidia-smi -L
-python3 scripts/bench_kernel.py --blocks 32 64 128 --warps 4 8 --out "$O/bench_kernel_gpu.json" 2>&1 \
+timeout 150 python3 scripts/bench_kernel.py --blocks 32 64 128 --warps 4 8 --out "$O/bench_kernel_gpu.json" 2>&1 \
   | tee "$O/bench_kernel.log" | grep -v -i warn | tail -9
+pack
 for r in xla pallas; do
-  python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
+  timeout 150 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
     --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | tee "$O/bp_$r.log" | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
+  pack
 done
 python3 - "$O" <<'PY'
 import sys, numpy as np
@@ -33,12 +36,14 @@ except Exception as e:  # the pallas case failed above
     print("no comparison:", e)
 PY
 cp results/profile_policy_gpu.jsonl "$O/" 2>/dev/null
-python3 scripts/profile_policy.py --label pallas --rollout pallas --out "$O/profile_policy_gpu.jsonl" 2>&1 \
+timeout 120 python3 scripts/profile_policy.py --label pallas --rollout pallas --out "$O/profile_policy_gpu.jsonl" 2>&1 \
   | tee "$O/profile_pallas.log" | grep -v -i warn | tail -2
+pack
 for r in xla pallas; do
-  python3 scripts/bench_episode.py --agents 36 --collect host --steps 500 --fill 50000 --rollout $r \
+  timeout 120 python3 scripts/bench_episode.py --agents 36 --collect host --steps 500 --fill 50000 --rollout $r \
     --out "$O/bench_episode_$r.json" 2>&1 | tee "$O/bench_episode_$r.log" | grep -v -i warn | grep "^| host" | tail -2
+  pack
 done
 ls -la "$O"
-if [ -n "${OUT:-}" ]; then tar czf "$OUT/kernel_check.tgz" -C "$O" .; fi
+pack
 exit 0
