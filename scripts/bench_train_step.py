@@ -37,7 +37,7 @@ def make_batches(key, steps, agents, n=32):
         mask=jnp.ones(shape, bool))
 
 
-def bench(agents: int, steps: int, repeats: int):
+def bench(agents: int, steps: int, repeats: int, unroll: int = 1):
     L = lira.learner(lira.preset("proposal", OBS, ACT, DIST))
     conds = ["nominal", "full", "proposal"]
     hyper = lira.stack_hypers([lira.preset(conds[i % 3], OBS, ACT, DIST).hyper() for i in range(agents)])
@@ -49,7 +49,7 @@ def bench(agents: int, steps: int, repeats: int):
         def body(st, b):
             st, m = jax.vmap(L.train_step)(st, b)
             return st, m["loss"]
-        return jax.lax.scan(body, states, batches)
+        return jax.lax.scan(body, states, batches, unroll=unroll)
 
     t0 = time.perf_counter()
     out = jax.block_until_ready(run(states, batches))
@@ -60,7 +60,7 @@ def bench(agents: int, steps: int, repeats: int):
         out = jax.block_until_ready(run(out[0], batches))
         times.append(time.perf_counter() - t0)
     med = float(np.median(times))
-    return dict(agents=agents, steps=steps, repeats=repeats, compile_plus_first_s=compile_s,
+    return dict(agents=agents, unroll=unroll, steps=steps, repeats=repeats, compile_plus_first_s=compile_s,
                 seconds_median=med, train_steps_per_s=steps / med,
                 agent_steps_per_s=steps * agents / med, ms_per_step=1e3 * med / steps,
                 finite=bool(jnp.all(jnp.isfinite(out[1]))))
@@ -71,6 +71,8 @@ def main():
     ap.add_argument("--agents", type=int, nargs="+", default=[1, 36])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--unroll", type=int, nargs="+", default=[1],
+                    help="lax.scan unroll factors to compare (the training loop's replay uses 1)")
     ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -79,13 +81,14 @@ def main():
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
                 matmul_precision=args.precision, host=platform.node(), cpu_count=os.cpu_count())
     rows = []
-    for a in args.agents:
-        r = bench(a, args.steps, args.repeats)
-        print(json.dumps(r))
-        rows.append(r)
-    base = next((r for r in rows if r["agents"] == 1), None)
-    if base:
-        for r in rows:
+    for u in args.unroll:
+        for a in args.agents:
+            r = bench(a, args.steps, args.repeats, u)
+            print(json.dumps(r))
+            rows.append(r)
+    for r in rows:
+        base = next((b for b in rows if b["agents"] == 1 and b["unroll"] == r["unroll"]), None)
+        if base:
             r["speedup_agent_steps_vs_1"] = r["agent_steps_per_s"] / base["agent_steps_per_s"]
     result = dict(info=info, rows=rows)
     out = args.out or f"results/bench_train_step_{dev.platform}.json"
@@ -96,10 +99,10 @@ def main():
           f"matmul precision {args.precision})", "",
           "Tail3 sizes (obs 26, action 4, disturbance 3), batch 32, steps inside lax.scan, median of "
           f"{args.repeats} runs of {args.steps} steps after compile.", "",
-          "| agents | train steps/s | agent-steps/s | ms/step | speed-up (agent-steps) vs 1 |",
-          "|---|---|---|---|---|"]
+          "| agents | scan unroll | train steps/s | agent-steps/s | ms/step | speed-up (agent-steps) vs 1 |",
+          "|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['agents']} | {r['train_steps_per_s']:.0f} | {r['agent_steps_per_s']:.0f} | "
+        md.append(f"| {r['agents']} | {r['unroll']} | {r['train_steps_per_s']:.0f} | {r['agent_steps_per_s']:.0f} | "
                   f"{r['ms_per_step']:.3f} | {r.get('speedup_agent_steps_vs_1', float('nan')):.1f} |")
     with open(out.replace(".json", ".md"), "w") as f:
         f.write("\n".join(md) + "\n")
