@@ -360,10 +360,15 @@ def _metric_keys():
 
 
 def episode_stats(ro: Rollout) -> dict:
-    """Per-agent episode numbers from a training rollout: score (return) and disturbance scale."""
+    """Per-agent episode numbers from a training rollout: score (return), the disturbance scale (``dscale``,
+    the sample standard deviation of d over the episode's steps and tail joints, as in the paper's figures)
+    and a robust one (``dscale_robust`` = 1.4826 × median |d|, which equals σ for d ~ N(0, σ²)). The two
+    differ when a few samples sit far out, e.g. at the box bound d_max: the standard deviation follows those,
+    the robust scale follows the core of the distribution."""
     r = np.asarray(ro.reward)
     d = np.asarray(ro.disturbance)
-    return {"score": r.sum(axis=0), "dscale": d.std(axis=(0, 2))}
+    return {"score": r.sum(axis=0), "dscale": d.std(axis=(0, 2)),
+            "dscale_robust": 1.4826 * np.median(np.abs(d), axis=(0, 2))}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -538,7 +543,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
             rows = []
             for i, lab in enumerate(labels):
                 row = {**lab, "agent": i, "episode": ep + 1, "score": float(stats["score"][i]),
-                       "dscale": float(stats["dscale"][i])}
+                       "dscale": float(stats["dscale"][i]), "dscale_robust": float(stats["dscale_robust"][i])}
                 row.update({k: float(v[i]) for k, v in m.items()})
                 row.update(wall_collect_s=t1 - t0, wall_learn_s=t2 - t1,
                            env_steps_per_s=len(labels) * steps / max(t1 - t0, 1e-9))

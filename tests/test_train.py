@@ -93,6 +93,7 @@ def test_smoke_end_to_end(reference_run):
         assert r["wall_policy_s"] + r["wall_env_s"] <= r["wall_collect_s"]
     nominal = [r for r in rows if r["condition"] == "nominal"]
     assert all(r["lambda"] == 1.0 and r["dscale"] < 0.2 / 3 * 3 for r in nominal)
+    assert all(0 < r["dscale_robust"] < 0.2 / 3 * 3 for r in nominal)
     with open(os.path.join(task, "main", "eval.json")) as f:
         ev = json.load(f)
     assert set(ev["returns"]) == {"nominal", "brownian3", "brownian6"}
@@ -323,3 +324,20 @@ def test_report_merges_hosts_seed_ranges(tmp_path):
     assert len(s["eval"]["iqm"]["proposal"]["nominal"]) == 6  # 3 seeds from each host
     md = open(tmp_path / "summary.md").read()
     assert "| proposal | 6 | 2 |" in md
+
+
+def test_episode_stats_robust_scale_follows_the_core_and_std_the_tails():
+    """5 % of the disturbances at the box bound lift the standard deviation to ≈ 0.23 while the robust scale
+    stays at the core's σ = 0.067."""
+    from lira_jax.train import Rollout, episode_stats
+
+    rng = np.random.default_rng(0)
+    t, a, k = 2000, 2, 3
+    d = rng.normal(0.0, 0.2 / 3, (t, a, k))
+    d[:, 1][rng.random((t, k)) < 0.05] = 1.0  # agent 1: 5 % at the bound
+    ro = Rollout(obs=np.zeros((t + 1, a, 1)), action=np.zeros((t, a, 1)), disturbance=d, reward=np.ones((t, a)))
+    st = episode_stats(ro)
+    np.testing.assert_allclose(st["score"], [t, t])
+    np.testing.assert_allclose(st["dscale_robust"], [0.2 / 3, 0.2 / 3], rtol=0.08)
+    assert abs(st["dscale"][0] - 0.2 / 3) < 0.005 and st["dscale"][1] > 0.2
+
