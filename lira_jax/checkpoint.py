@@ -158,5 +158,4 @@ class RunCheckpointer:
         return state, buffers, key, meta
 
     def close(self):
-        self._mgr.wait_until_finished()
-        self._mgr.close()
+        self._mgr.close()  # waits for a background write first

@@ -542,8 +542,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
             t2 = time.perf_counter()
             rows = []
             for i, lab in enumerate(labels):
-                row = {**lab, "agent": i, "episode": ep + 1, "score": float(stats["score"][i]),
-                       "dscale": float(stats["dscale"][i]), "dscale_robust": float(stats["dscale_robust"][i])}
+                row = {**lab, "agent": i, "episode": ep + 1, **{k: float(v[i]) for k, v in stats.items()}}
                 row.update({k: float(v[i]) for k, v in m.items()})
                 row.update(wall_collect_s=t1 - t0, wall_learn_s=t2 - t1,
                            env_steps_per_s=len(labels) * steps / max(t1 - t0, 1e-9))
