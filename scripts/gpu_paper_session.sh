@@ -8,6 +8,8 @@
 # (the checkpoint fingerprint includes the rollout). Then it runs scripts/gpu_paper_run.sh with what is left of
 # CMD_LIMIT (default 560 s). Chain further calls within the machine's warm window until "sweep exit code 0";
 # the call that completes the run also writes $OUT/gap_decomposition_gpu.{json,md} from its checkpoints.
+# REQUIRE=pallas: start the run only if pallas was chosen; otherwise exit with code 3 right after the choice (so
+# that the same command can go on with other work, e.g. `...; [ $? = 3 ] && bash scripts/gpu_paper_run.sh ...`).
 set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
@@ -48,6 +50,10 @@ PY
   [ -n "${OUT:-}" ] && tar czf "$OUT/rollout_choice.tgz" -C "$O" .
 fi
 R=$(cat "$RUN/rollout" 2>/dev/null || echo xla)
+if [ "${REQUIRE:-}" = pallas ] && [ "$R" != pallas ]; then
+  echo "rollout $R: the run is not started (REQUIRE=pallas); exit code 3"
+  exit 3
+fi
 LEFT=$(( ${CMD_LIMIT:-560} - ($(date +%s) - T0) - 25 ))
 echo "rollout $R, time limit $LEFT s"
 TIME_LIMIT=$LEFT bash scripts/gpu_paper_run.sh --rollout "$R" "$@" | tee /tmp/session_run.log
