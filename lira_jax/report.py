@@ -232,14 +232,11 @@ def write_summary(run_dir: str) -> str:
         lines.append(f"Per episode: collection {np.median(coll):.2f} s{split}, learning {np.median(learn):.2f} s "
                      f"(medians); last episode learning {learn[-1]:.2f} s.")
         lines.append("")
-    path = os.path.join(run_dir, "summary.md")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write("\n".join(lines))
-    os.replace(tmp, path)
-    if summ is not None:
-        from lira_jax.train import write_json_atomic
+    from lira_jax.train import write_json_atomic, write_text_atomic
 
+    path = os.path.join(run_dir, "summary.md")
+    write_text_atomic(path, "\n".join(lines))
+    if summ is not None:
         write_json_atomic(os.path.join(run_dir, "summary.json"), {"eval": summ, "lambda": lam})
     return path
 

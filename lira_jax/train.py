@@ -415,14 +415,19 @@ def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: st
 # --------------------------------------------------------------------------------------------------
 # Files: incremental metrics (JSONL) and atomic JSON
 # --------------------------------------------------------------------------------------------------
-def write_json_atomic(path: str, obj) -> None:
-    """Write JSON to ``path`` via a temporary file and ``os.replace`` (never a half-written file)."""
+def write_text_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file and ``os.replace`` (never a half-written file)."""
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=_json_default)
+        f.write(text)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: str, obj) -> None:
+    """Write JSON to ``path`` atomically (``write_text_atomic``); numpy scalars and arrays are converted."""
+    write_text_atomic(path, json.dumps(obj, indent=1, default=_json_default))
 
 
 def _json_default(x):

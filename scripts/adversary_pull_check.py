@@ -25,6 +25,7 @@ import json
 import os
 import sys
 import time
+from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -111,9 +112,6 @@ def main():
             print(json.dumps(rows[-1]), flush=True)
     info = dict(platform=jax.devices()[0].platform, jax=jax.__version__, episodes=args.episodes, seeds=args.seeds,
                 rows_per_episode=ROWS_PER_EPISODE, batch=BATCH, wall_s=time.perf_counter() - t0)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(dict(info=info, rows=rows), f, indent=1)
     show = sorted({1, 2, 5, 10, 20, args.episodes} & set(range(1, args.episodes + 1)))
     md = ["# The adversary's pull back to the prior at λ = 1 (`scripts/adversary_pull_check.py`)", "",
           f"Proposal with λ fixed at 1, AdaTerm, {args.seeds} seeds, {ROWS_PER_EPISODE} disturbances per episode "
@@ -131,9 +129,7 @@ def main():
                          f"{np.mean([r['frac_over_half'] for r in rr]):.3f}")
         last = [r["kl_mean"] for r in rows if r["mode"] == mode and r["episode"] == args.episodes]
         md.append(f"| {mode} | " + " | ".join(cells) + f" | {np.mean(last):.2f} |")
-    with open(args.out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(args.out, dict(info=info, rows=rows), md)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import os
 import sys
 import tempfile
 import time
+from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -62,9 +63,6 @@ def main():
     info = dict(platform=dev.platform, device_kind=dev.device_kind, cpu_count=os.cpu_count(), agents=a, rows=n,
                 buffer_bytes=nbytes, repeats=args.repeats, dir=root)
     out = args.out or f"results/bench_checkpoint_{dev.platform}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(dict(info=info, rows=out_rows), f, indent=1)
     md = [f"# One training-loop checkpoint ({dev.platform}, {os.cpu_count()} CPU cores; "
           f"`scripts/bench_checkpoint.py`)", "",
           f"{a} agents × {n} buffer rows ({nbytes / 1e9:.2f} GB) plus parameters and a {len(history)}-row history; "
@@ -74,9 +72,7 @@ def main():
         rr = [r for r in out_rows if r["async_save"] == mode]
         md.append(f"| {'asynchronous (default)' if mode else 'synchronous'} | "
                   f"{np.median([r['returns_s'] for r in rr]):.2f} | {np.median([r['written_s'] for r in rr]):.2f} |")
-    with open(out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(out, dict(info=info, rows=out_rows), md)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import json
 import os
 import sys
 import time
+from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -104,11 +105,8 @@ def main():
             if base and r["collect"] == collect:
                 r["speedup_vs_1_agent"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
     out = args.out or f"results/bench_episode_{dev.platform}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
                 matmul_precision=args.precision, cpu_count=os.cpu_count(), planner="unrolled", rollout=args.rollout)
-    with open(out, "w") as f:
-        json.dump(dict(info=info, rows=rows), f, indent=2)
     md = [f"# One training episode ({info['device_kind']}, jax {info['jax']}, precision {args.precision}, "
           f"rollout {args.rollout})", "",
           f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
@@ -121,9 +119,7 @@ def main():
                   f"{r['control_steps_per_s']:.0f} | "
                   f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
                   f"{r.get('speedup_vs_1_agent', float('nan')):.1f} |")
-    with open(out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(out, dict(info=info, rows=rows), md)
 
 
 if __name__ == "__main__":

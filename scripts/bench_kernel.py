@@ -14,6 +14,7 @@ import json
 import os
 import sys
 import time
+from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -78,11 +79,8 @@ def main():
                          "max_rel_diff": diff})
             print(json.dumps(rows[-1]), flush=True)
     out = args.out or f"results/bench_kernel_{dev.platform}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     info = {"platform": dev.platform, "device_kind": dev.device_kind, "jax": jax.__version__, "agents": args.agents,
             "candidates": args.candidates, "interpret": args.interpret}
-    with open(out, "w") as f:
-        json.dump({"info": info, "rows": rows}, f, indent=2)
     md = [f"# The planner's returns function ({info['device_kind']}, jax {info['jax']})", "",
           f"{args.agents} agents × {args.candidates} candidates × H = 12 (one planner iteration's rollout), full "
           "float32; max rel diff = largest |returns − XLA returns| / max |XLA returns|.", "",
@@ -90,9 +88,7 @@ def main():
     for r in rows:
         md.append(f"| {r['rollout']} | {r['block'] or '-'} | {r['warps'] or '-'} | {r['median_us']:.0f} | "
                   f"{r['p99_us']:.0f} | {r['max_rel_diff']:.2g} |")
-    with open(out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(out, {"info": info, "rows": rows}, md)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import json
 import os
 import sys
 import time
+from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -55,19 +56,14 @@ def main():
             print(json.dumps(rows[-1]), flush=True)
     host = "gpu_host" if any(d.platform == "gpu" for d in jax.devices()) else "cpu"
     out = args.out or f"results/physics_gaps_{host}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     info = dict(cpu_count=os.cpu_count(), batch=args.batch, gap_ms=args.gap_ms, steps=args.steps)
-    with open(out, "w") as f:
-        json.dump(dict(info=info, rows=rows), f, indent=2)
     md = [f"# Native physics after a pause ({os.cpu_count()} CPU cores, {args.batch} worms, gap "
           f"{args.gap_ms:g} ms)", "", "ms per control step (median)", "",
           "| threads | back to back | after sleep | after busy-wait |", "|---|---|---|---|"]
     for nth in sorted({r["threads"] for r in rows}):
         v = {r["mode"]: r["median_ms"] for r in rows if r["threads"] == nth}
         md.append(f"| {nth} | {v['back_to_back']:.2f} | {v['after_sleep']:.2f} | {v['after_spin']:.2f} |")
-    with open(out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(out, dict(info=info, rows=rows), md)
 
 
 if __name__ == "__main__":

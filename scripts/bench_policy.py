@@ -17,6 +17,7 @@ import json
 import os
 import sys
 import time
+from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -131,11 +132,8 @@ def main():
         import numpy as np
         np.savez(args.save_actions, **saved)
     out = args.out or f"results/bench_policy_{dev.platform}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
                 matmul_precision=args.precision, candidates=args.candidates, calls=args.calls, rollout=args.rollout)
-    with open(out, "w") as f:
-        json.dump(dict(info=info, rows=rows, max_action_diff=diffs), f, indent=2)
     md = [f"# One control step of the training policy ({info['device_kind']}, jax {info['jax']}, precision "
           f"{args.precision})", "",
           f"Tail3, {args.candidates} candidates, K = 4, H = 12; host-driver timing (observation in, action and "
@@ -146,9 +144,7 @@ def main():
                   f"{r['median_ms']:.2f} | {r['p99_ms']:.2f} |")
     md += ["", "Largest difference of the executed actions, unrolled vs looped: "
            + ", ".join(f"{a} agents {d:.2g}" for a, d in diffs.items())]
-    with open(out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(out, dict(info=info, rows=rows, max_action_diff=diffs), md)
 
 
 if __name__ == "__main__":

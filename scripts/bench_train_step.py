@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lira_jax import lira
+from _results import write_results
 
 OBS, ACT, DIST = 26, 4, 3
 
@@ -92,9 +93,6 @@ def main():
             r["speedup_agent_steps_vs_1"] = r["agent_steps_per_s"] / base["agent_steps_per_s"]
     result = dict(info=info, rows=rows)
     out = args.out or f"results/bench_train_step_{dev.platform}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(result, f, indent=2)
     md = [f"# train_step throughput ({info['device_kind']}, {info['platform']}, jax {info['jax']}, "
           f"matmul precision {args.precision})", "",
           "Tail3 sizes (obs 26, action 4, disturbance 3), batch 32, steps inside lax.scan, median of "
@@ -104,9 +102,7 @@ def main():
     for r in rows:
         md.append(f"| {r['agents']} | {r['unroll']} | {r['train_steps_per_s']:.0f} | {r['agent_steps_per_s']:.0f} | "
                   f"{r['ms_per_step']:.3f} | {r.get('speedup_agent_steps_vs_1', float('nan')):.1f} |")
-    with open(out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(out, result, md)
 
 
 if __name__ == "__main__":

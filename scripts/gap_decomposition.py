@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import sys
+from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -102,9 +103,6 @@ def main():
         ap.error(f"{args.run_out}: no group with a checkpoint")
     name = os.path.basename(os.path.normpath(args.run_out))
     out = args.out or f"results/gap_decomposition_{name}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({"run": args.run_out, "rows": rows}, f, indent=1)
     parts = ["joint_angle", "joint_velocity", "prev_action", "prev_disturbance", "root_height", "root_pitch",
              "root_vx", "root_vz", "root_pitch_velocity", "reward", "total", "total_without_prev_disturbance",
              "total_median"]
@@ -118,9 +116,7 @@ def main():
         rs = [r for r in rows if r["condition"] == cond]
         md.append(f"| {cond} | {len(rs)} | {np.mean([r['dscale'] for r in rs]):.3f} | "
                   + " | ".join(f"{np.mean([r[p] for r in rs]):.2f}" for p in parts) + " |")
-    with open(out.replace(".json", ".md"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    print("\n".join(md))
+    write_results(out, {"run": args.run_out, "rows": rows}, md)
 
 
 if __name__ == "__main__":
