@@ -59,6 +59,12 @@ class UsageError(ValueError):
     pass
 
 
+#: jax_default_matmul_precision values of --matmul-precision: the coarse levels and two dot algorithms (presets of
+#: jax.lax.DotAlgorithmPreset) that split each float32 operand into bfloat16 (×6 products) or TF32 (×3) parts and so
+#: keep float32 accuracy while running on tensor cores.
+MATMUL_PRECISIONS = ("default", "high", "highest", "BF16_BF16_F32_X6", "TF32_TF32_F32_X3")
+
+
 class DeviceError(ValueError):
     """More devices requested than visible."""
 
@@ -94,8 +100,10 @@ def parse_args(argv=None):
     p.add_argument("--devices", default="all",
                    help="'all' (default) or N: shard the agents of a group over that many local devices "
                         "(the largest number that divides the group's agent count is used)")
-    p.add_argument("--matmul-precision", default="highest", choices=["default", "high", "highest"],
-                   help="jax_default_matmul_precision (default highest: full float32, also on GPUs)")
+    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
+                   help="jax_default_matmul_precision (default highest: full float32, also on GPUs); "
+                        "BF16_BF16_F32_X6 and TF32_TF32_F32_X3 (GPU only) are dot algorithms that reach float32 "
+                        "accuracy on tensor cores; default/high allow TF32 on GPUs")
     p.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"],
                    help="the planner's model rollout: 'xla' (default), 'pallas' (one fused GPU kernel per planner "
                         "iteration, lira_jax.kernels; experimental, GPU only), 'pallas-interpret' (that kernel "
@@ -166,6 +174,12 @@ def validate(args) -> None:
         raise UsageError(f"--seed-offset {args.seed_offset}: must be >= 0")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.matmul_precision.startswith("TF32"):
+        import jax
+
+        if jax.default_backend() != "gpu":
+            raise UsageError(f"--matmul-precision {args.matmul_precision} needs a GPU (TF32 tensor cores); this JAX "
+                             f"runs on {jax.default_backend()}: use highest or BF16_BF16_F32_X6")
     if args.rollout == "pallas":
         import jax
 

@@ -20,6 +20,7 @@ import time
 from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from lira_jax.sweep import MATMUL_PRECISIONS  # noqa: E402
 
 
 def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None,
@@ -85,7 +86,7 @@ def main():
     ap.add_argument("--candidates", type=int, default=1024)
     ap.add_argument("--task", default="tail3")
     ap.add_argument("--threads", type=int, default=None, help="native physics worker threads (host driver)")
-    ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
+    ap.add_argument("--precision", default="highest", choices=MATMUL_PRECISIONS)
     ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"])
     ap.add_argument("--out", default=None)
     args = ap.parse_args()

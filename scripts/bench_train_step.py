@@ -22,6 +22,7 @@ import numpy as np
 
 from lira_jax import lira
 from _results import write_results
+from lira_jax.sweep import MATMUL_PRECISIONS
 
 OBS, ACT, DIST = 26, 4, 3
 
@@ -74,7 +75,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--unroll", type=int, nargs="+", default=[1],
                     help="lax.scan unroll factors to compare (the training loop's replay uses 1)")
-    ap.add_argument("--precision", default="highest", choices=["default", "high", "highest"])
+    ap.add_argument("--precision", default="highest", choices=MATMUL_PRECISIONS)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     jax.config.update("jax_default_matmul_precision", args.precision)

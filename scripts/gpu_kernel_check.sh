@@ -5,9 +5,11 @@
 #   1. the policy step of 36 agents (unrolled planner, full float32), xla vs pallas: median / p99 ms and the
 #      executed actions (their largest difference is printed);
 #   2. a device trace of the pallas step (kernels per call, busy vs span), appended to the xla profile;
-#   3. one training episode, 36 agents, xla vs pallas (collection and learning seconds).
+#   3. the policy step with the XLA rollout at the float32-accurate dot algorithms BF16_BF16_F32_X6 and
+#      TF32_TF32_F32_X3 (tensor cores), their actions against float32's;
+#   4. one training episode, 36 agents, xla vs pallas (collection and learning seconds; EPISODES=0 skips it).
 # Every step has a timeout (a compile that hangs must not eat the command). Results, with every step's whole log (<step>.log), packed into $OUT/kernel_check.tgz (at most 8 files come back):
-# bench_kernel_gpu.{json,md}, bp_<rollout>.{json,md}, act_<rollout>.npz, profile_policy_gpu.{jsonl,md},
+# bench_kernel_gpu.{json,md}, bp_<rollout or precision>.{json,md}, act_<rollout or precision>.npz, profile_policy_gpu.{jsonl,md},
 # bench_episode_<rollout>.{json,md}.
 set -u
 if [ ! -d /tmp/site/mujoco ]; then
@@ -25,21 +27,30 @@ for r in xla pallas; do
     --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | tee "$O/bp_$r.log" | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
   pack
 done
+# the XLA rollout with float32-accurate dot algorithms on tensor cores (sweep --matmul-precision)
+for p in BF16_BF16_F32_X6 TF32_TF32_F32_X3; do
+  timeout 120 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --precision $p \
+    --save-actions "$O/act_$p.npz" --out "$O/bp_$p.json" 2>&1 | tee "$O/bp_$p.log" | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
+  pack
+done
 python3 - "$O" <<'PY'
-import sys, numpy as np
-o = sys.argv[1]
-try:
-    a, b = np.load(f"{o}/act_xla.npz"), np.load(f"{o}/act_pallas.npz")
-    k = "agents36_unrolled"
-    print(f"executed actions, pallas vs xla: max |diff| = {np.max(np.abs(a[k] - b[k])):.3g}")
-except Exception as e:  # the pallas case failed above
-    print("no comparison:", e)
+import glob, os, sys, numpy as np
+o, k = sys.argv[1], "agents36_unrolled"
+for f in sorted(glob.glob(f"{o}/act_*.npz")):
+    name = os.path.basename(f)[4:-4]
+    if name == "xla":
+        continue
+    try:
+        print(f"executed actions, {name} vs xla (highest): max |diff| = "
+              f"{np.max(np.abs(np.load(f)[k] - np.load(f'{o}/act_xla.npz')[k])):.3g}")
+    except Exception as e:  # a case failed above
+        print(f"{name}: no comparison:", e)
 PY
 cp results/profile_policy_gpu.jsonl "$O/" 2>/dev/null
 timeout 120 python3 scripts/profile_policy.py --label pallas --rollout pallas --out "$O/profile_policy_gpu.jsonl" 2>&1 \
   | tee "$O/profile_pallas.log" | grep -v -i warn | tail -2
 pack
-for r in xla pallas; do
+for r in $([ "${EPISODES:-1}" = 0 ] || echo xla pallas); do  # EPISODES=0 skips the episode benchmark
   timeout 120 python3 scripts/bench_episode.py --agents 36 --collect host --steps 500 --fill 50000 --rollout $r \
     --out "$O/bench_episode_$r.json" 2>&1 | tee "$O/bench_episode_$r.log" | grep -v -i warn | grep "^| host" | tail -2
   pack

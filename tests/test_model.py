@@ -91,6 +91,24 @@ def test_mean_rollout_return_matches_loop(setup):
     np.testing.assert_allclose(ret, manual, rtol=1e-5, atol=1e-5)
 
 
+def test_dot_algorithm_setting_reaches_every_dot_of_the_rollout(setup):
+    """--matmul-precision BF16_BF16_F32_X6 (sweep.MATMUL_PRECISIONS) is set through jax_default_matmul_precision:
+    every dot of the planner's mean rollout carries the ×6 bfloat16 algorithm (float32 accuracy on tensor cores),
+    and the returns equal the float32 ones here (the CPU computes it in float32; the GPU's accuracy is measured by
+    scripts/bench_policy.py --precision BF16_BF16_F32_X6 --save-actions)."""
+    wm, params, s, a, d = setup
+    actions = jax.random.uniform(jax.random.key(7), (64, 12, 2), minval=-1, maxval=1)
+    fn = jax.jit(lambda p, x, u: M.mean_rollout_return(wm, p, x, u))
+    with jax.default_matmul_precision("BF16_BF16_F32_X6"):
+        text = fn.lower(params, s[0], actions).as_text()
+        x6 = np.asarray(fn(params, s[0], actions))
+    dots = [line for line in text.splitlines() if "dot_general" in line]
+    assert len(dots) >= 3 and all("num_primitive_operations = 6" in line for line in dots), dots
+    with jax.default_matmul_precision("highest"):
+        hi = np.asarray(fn(params, s[0], actions))
+    np.testing.assert_allclose(x6, hi, rtol=1e-5, atol=1e-5)
+
+
 def test_fixed_normalization_of_inputs_and_outputs():
     shift, scale, out = (1.0, -2.0, 0.5), (2.0, 4.0, 0.5), (3.0, 1.0, 2.0, 10.0)
     wm_n = M.WorldModel(obs_dim=3, reward_dim=1, num_bins=4, input_shift=shift, input_scale=scale,

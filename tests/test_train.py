@@ -232,7 +232,9 @@ def test_cli_rejects_bad_arguments_before_compiling(capsys):
                         (["--backend", "gpu"], "--backend"), (["--conditions", "full,full"], "duplicates"),
                         (["--threads", "0"], "--threads"), (["--set", "bogus=1"], "not a settable"),
                         (["--set", "rho=-1"], "LiRAConfig.rho"), (["--set", "rho"], "FIELD=VALUE"),
-                        (["--set", "obs_dim=3"], "not a settable")):
+                        (["--set", "obs_dim=3"], "not a settable"),
+                        (["--matmul-precision", "TF32_TF32_F32_X3"], "needs a GPU"),
+                        (["--matmul-precision", "F16"], "--matmul-precision")):
         with pytest.raises(SystemExit) as e:
             sweep.parse_args(bad)
         assert e.value.code == 2
