@@ -131,13 +131,83 @@ def claims(runs):
         out.append(("Early-learning curriculum: λ first rises, then falls",
                     f"Tail3 Proposal seed-mean λ: {m[0]:.2f} at episode 1, peak {m[peak]:.2f} at episode {x[peak]}, "
                     f"{m[-1]:.2f} at episode {x[-1]}", verdict, "holds if the peak is interior and λ then falls by > 0.1"))
-    for name, cond in (("-LiRA (no_lira) is the most conservative", "no_lira"),
-                       ("-RNF violates the constraint even with λ → 1", "no_rnf"),
-                       ("-HRG fails to move the adversary's scale back toward the prior", "no_hrg"),
-                       ("-MMB drifts to λ → 1 and is less robust at the strongest disturbance", "no_mmb")):
-        have = t3 and cond in t3["curves"]
-        out.append((name, "Tail3 run present" if have else f"no Tail3 `{cond}` run", "not run" if not have else "see notes",
-                    "needs the ablation run"))
+    out += ablation_claims(t3, stats)
+    return out
+
+
+LAMBDA_HIGH = 0.9  # "λ → 1" in the ablation claims: the seed-mean λ over the last 10 % of episodes at least this
+
+
+def _final(t3, cond, key):
+    """Seed-mean curve of ``key`` for ``cond``, averaged over the last 10 % of episodes (NaN if absent)."""
+    if cond not in t3["curves"]:
+        return np.nan
+    _, m, _ = t3["curves"][cond][key]
+    k = max(1, len(m) // 10)
+    return float(np.nanmean(m[-k:]))
+
+
+def ablation_claims(t3, stats):
+    """The four claims of the ablation section (Tail3), each with an explicit rule; 'not run' without the run.
+
+    ``stats(task, cond, disturbance)`` -> (robust mean, half-width) of the test returns."""
+    out = []
+    have = (lambda c: bool(t3) and c in t3["curves"])
+    ablations = [c for c in ("proposal", "no_lira", "no_rnf", "no_hrg", "no_mmb") if have(c)]
+    # -LiRA: the worst performance, a too conservative policy
+    name, rule = ("-LiRA (no_lira) is the most conservative",
+                  "holds if no_lira has the lowest eq:metric of Proposal and the ablations run; 'partly' if only its "
+                  "nominal-noise test score is the lowest (needs Proposal or another ablation beside it)")
+    if have("no_lira") and len(ablations) >= 2 and "metric_stats" in t3["summary"]:
+        ms = {c: t3["summary"]["metric_stats"][c][0] for c in ablations if c in t3["summary"]["metric_stats"]}
+        nom = {c: stats("tail3", c, "nominal")[0] for c in ablations}
+        verdict = ("holds" if min(ms, key=ms.get) == "no_lira" else
+                   "partly" if min(nom, key=nom.get) == "no_lira" else "does not hold")
+        out.append((name, "Tail3 eq:metric: " + ", ".join(f"{c} {v:.0f}" for c, v in ms.items())
+                    + "; nominal-noise test score: " + ", ".join(f"{c} {v:.0f}" for c, v in nom.items()), verdict, rule))
+    else:
+        out.append((name, "no Tail3 `no_lira` run beside Proposal or another ablation", "not run", rule))
+    # -RNF: the gap is not reduced even with λ → 1
+    name, rule = ("-RNF violates the constraint even with λ → 1",
+                  f"holds if no_rnf's final λ ≥ {LAMBDA_HIGH} and its final gap > ρ = {RHO} (final: the seed mean "
+                  "over the last 10 % of episodes); 'partly' if the gap stays > ρ with a lower λ")
+    if have("no_rnf"):
+        lam, gap = _final(t3, "no_rnf", "lambda"), _final(t3, "no_rnf", "gap")
+        ref = f"; Proposal: λ {_final(t3, 'proposal', 'lambda'):.3f}, gap {_final(t3, 'proposal', 'gap'):.2f}" \
+            if have("proposal") else ""
+        verdict = "holds" if lam >= LAMBDA_HIGH and gap > RHO else "partly" if gap > RHO else "does not hold"
+        out.append((name, f"Tail3 no_rnf: final λ {lam:.3f}, final gap {gap:.2f}{ref}", verdict, rule))
+    else:
+        out.append((name, "no Tail3 `no_rnf` run", "not run", rule))
+    # -HRG: the adversary's scale does not come back to the prior's with λ → 1
+    name, rule = ("-HRG fails to move the adversary's scale back toward the prior",
+                  f"holds if no_hrg's final λ ≥ {LAMBDA_HIGH}, its final disturbance scale (std of d) is more than "
+                  "twice the prior's (Nominal's, which samples the prior) and above Proposal's (HRG makes the "
+                  "difference); 'partly' if only the first two")
+    if have("no_hrg") and have("nominal"):
+        lam, sc, prior = (_final(t3, "no_hrg", "lambda"), _final(t3, "no_hrg", "dscale"),
+                          _final(t3, "nominal", "dscale"))
+        prop = _final(t3, "proposal", "dscale") if have("proposal") else np.nan
+        wide = lam >= LAMBDA_HIGH and sc > 2 * prior
+        verdict = "holds" if wide and sc > prop else "partly" if wide else "does not hold"
+        out.append((name, f"Tail3 no_hrg: final λ {lam:.3f}, scale {sc:.3f}; prior (Nominal) {prior:.3f}, "
+                    f"Proposal {prop:.3f}", verdict, rule))
+    else:
+        out.append((name, "no Tail3 `no_hrg` run (with Nominal for the prior's scale)", "not run", rule))
+    # -MMB: λ drifts to 1, less robust than Proposal at the strongest disturbance
+    name, rule = ("-MMB drifts to λ → 1 and is less robust at the strongest disturbance",
+                  f"holds if no_mmb's final λ ≥ {LAMBDA_HIGH} and its k = 6 test score is below Proposal's; "
+                  "'partly' if one of the two")
+    if have("no_mmb") and have("proposal"):
+        lam = _final(t3, "no_mmb", "lambda")
+        k6, k6p = stats("tail3", "no_mmb", "brownian6")[0], stats("tail3", "proposal", "brownian6")[0]
+        n = int(lam >= LAMBDA_HIGH) + int(k6 < k6p)
+        verdict = "holds" if n == 2 else "partly" if n == 1 else "does not hold"
+        out.append((name, f"Tail3 no_mmb: final λ {lam:.3f}, k=6 test score {k6:.0f} (Proposal {k6p:.0f}); "
+                    f"nominal noise {stats('tail3', 'no_mmb', 'nominal')[0]:.0f} (Proposal "
+                    f"{stats('tail3', 'proposal', 'nominal')[0]:.0f})", verdict, rule))
+    else:
+        out.append((name, "no Tail3 `no_mmb` run beside Proposal", "not run", rule))
     return out
 
 
