@@ -130,6 +130,7 @@ def main():
         saved.update({f"agents{a}_{'unrolled' if u else 'looped'}": x for u, x in acts.items()})
     if args.save_actions:
         import numpy as np
+        os.makedirs(os.path.dirname(args.save_actions) or ".", exist_ok=True)
         np.savez(args.save_actions, **saved)
     out = args.out or f"results/bench_policy_{dev.platform}.json"
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
