@@ -78,6 +78,39 @@ def hrg(adv: Adversary, raw, d, d_max) -> HRGOut:
     return HRGOut(d_hat, lp)
 
 
+def reparameterized(adv: Adversary, raw, z, d_max) -> HRGOut:
+    """d = g(z; s, φ) for given base points z ∈ [−d_max, d_max]^k, with ln ϖ(d | s; φ); the gradient reaches φ
+    through d and the density (the reparameterization gradient of fresh samples; ``kl_samples="fresh"``)."""
+    kw = dict(kind="box", num_bins=adv.num_bins, bound=d_max, alpha=adv.transformability)
+    d, logdet = flows.transform(z, raw, **kw)
+    return HRGOut(d, jnp.sum(-logdet - jnp.log(2.0 * d_max), axis=-1))
+
+
+# Rank-1 lattice over the minibatch rows (the R_k sequence: 1/φ_k^j for the generalized golden ratio φ_k)
+# and a Cranley-Patterson shift per train step (Weyl steps of √2, √3, √5, √7, √11, √13 fractional parts).
+_WEYL = (0.41421356237, 0.73205080757, 0.2360679775, 0.64575131106, 0.31662479036, 0.60555127546)
+
+
+def base_points(shape, step, d_max):
+    """Deterministic, well-spread points of the uniform base U(−d_max, d_max)^k: ``shape`` = [..., N, k] (k ≤ 6).
+
+    Row i of train step t gets frac(shift_t + i α) with α the R_k lattice generator and shift_t = frac(t w):
+    each minibatch covers the box evenly, and successive steps move the lattice, so the estimate is not tied
+    to fixed points."""
+    *lead, n, k = shape
+    if k > len(_WEYL):
+        raise ValueError(f"base_points: at most {len(_WEYL)} disturbance dimensions, got {k}")
+    phi = 2.0
+    for _ in range(30):  # φ_k: the positive root of x^(k+1) = x + 1
+        phi = (1.0 + phi) ** (1.0 / (k + 1))
+    alpha = jnp.asarray([phi ** -(j + 1) for j in range(k)], jnp.float32)
+    t = jnp.mod(jnp.asarray(step, jnp.int32), 4096).astype(jnp.float32)  # keeps t·w exact enough in float32
+    shift = jnp.mod(t * jnp.asarray(_WEYL[:k], jnp.float32), 1.0)
+    u = jnp.mod(shift + jnp.arange(n, dtype=jnp.float32)[:, None] * alpha, 1.0)
+    u = jnp.broadcast_to(u, tuple(lead) + (n, k))
+    return (2.0 * u - 1.0) * d_max
+
+
 def prior_log_prob(d, sigma0):
     """ln ϖ(d) of the Gaussian prior N(0, σ0²) per dimension, summed over the last axis."""
     return jnp.sum(norm.logpdf(d, 0.0, sigma0), axis=-1)

@@ -49,6 +49,7 @@ sg = jax.lax.stop_gradient
 
 FLOWS = ("odd", "transformable")
 ADVERSARY_GRADIENTS = ("hrg", "score")
+KL_SAMPLES = ("buffer", "fresh")
 CONDITIONS = ("nominal", "full", "proposal", "proposal_state", "no_lira", "no_rnf", "no_hrg", "no_mmb")
 
 
@@ -62,7 +63,11 @@ class LiRAConfig:
     Sizes: obs_dim, action_dim, disturbance_dim, reward_dim.
     Structure (separate compiles): flow ("odd" RNF | "transformable" for −RNF), adversary_gradient
       ("hrg" | "score" for −HRG), state_dependent_lambda, num_bins, rnf_bound, transformability,
-      residual_model, learning_rate, adaterm_* options.
+      residual_model, learning_rate, adaterm_* options, kl_samples.
+      kl_samples: where the Monte-Carlo KL of L^φ is evaluated — "buffer" (the paper, Alg. 1: at d̂, the
+        stored disturbances through HRG) or "fresh" (an experiment, not the paper: at base points of the
+        current adversary, reparameterized, one per minibatch row; needs adversary_gradient="hrg";
+        docs/deviations.md). The adversarial term ℓ^a always uses the stored d.
     Numbers (vmappable across agents):
       rho: tolerance ρ ≥ 0 of eq:light_robust (paper 1.5).
       beta: prior regularization gain β ≥ 0 (1e-3 scalar λ, 5e-3 state-dependent λ); ``math.inf``
@@ -82,6 +87,7 @@ class LiRAConfig:
     # structure
     flow: str = "odd"
     adversary_gradient: str = "hrg"
+    kl_samples: str = "buffer"
     state_dependent_lambda: bool = False
     num_bins: int = 8
     rnf_bound: float = 3.0
@@ -116,6 +122,10 @@ class LiRAConfig:
         need(self.num_bins >= 2, "num_bins", "an integer >= 2")
         need(self.flow in FLOWS, "flow", FLOWS)
         need(self.adversary_gradient in ADVERSARY_GRADIENTS, "adversary_gradient", ADVERSARY_GRADIENTS)
+        need(self.kl_samples in KL_SAMPLES, "kl_samples", KL_SAMPLES)
+        if self.kl_samples == "fresh" and self.adversary_gradient != "hrg":
+            raise ValueError("LiRAConfig.kl_samples='fresh' reparameterizes samples of the adversary and needs "
+                             f"adversary_gradient='hrg'; got {self.adversary_gradient!r}")
         need(_finite(self.rnf_bound) and self.rnf_bound > 0, "rnf_bound", "a finite number > 0")
         need(_finite(self.transformability) and 0.0 <= self.transformability < 1.0,
              "transformability", "a number in [0, 1)")
@@ -156,7 +166,7 @@ class LiRAConfig:
     def structure(self) -> tuple:
         """The fields that change the compiled program; configs with equal structure can be vmapped."""
         names = ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "flow", "adversary_gradient",
-                 "state_dependent_lambda", "num_bins", "rnf_bound", "transformability",
+                 "kl_samples", "state_dependent_lambda", "num_bins", "rnf_bound", "transformability",
                  "residual_model", "learning_rate", "input_shift", "input_scale", "output_scale")
         return tuple((n, getattr(self, n)) for n in names)
 
@@ -272,7 +282,7 @@ class Learner(NamedTuple):
     adversary: adv_lib.Adversary
     init: Callable  # (key, hyper=None) -> LiRAState
     train_step: Callable  # (state, batch) -> (state, metrics)
-    loss: Callable  # (params, hyper, batch) -> (total, metrics)
+    loss: Callable  # (params, hyper, batch, step=0) -> (total, metrics)
     disturb: Callable  # (params, hyper, s, key) -> d
     lambda_value: Callable  # (params, hyper, s) -> λ (scalar or per state)
     gamma_value: Callable  # (params, hyper) -> γ
@@ -341,7 +351,9 @@ def learner(config: LiRAConfig) -> Learner:
         d_prior = adv_lib.prior_sample(k_prior, d_flow.shape, hyper.sigma0, hyper.d_max)
         return jnp.where(hyper.learn_adversary > 0, d_flow, d_prior)
 
-    def loss(params, hyper: LiRAHyper, batch: Batch):
+    def loss(params, hyper: LiRAHyper, batch: Batch, step=0):
+        """The total loss of Alg. 1 and its metrics; ``step`` (the train step) only places the base points of
+        ``kl_samples="fresh"``."""
         mask = batch.mask
         learn_adv = hyper.learn_adversary > 0
         y = jnp.concatenate([batch.s_next, batch.r], axis=-1)
@@ -369,8 +381,13 @@ def learner(config: LiRAConfig) -> Learner:
         mmb = constraints.mmb(per_sample, gamma, mask)
 
         # L^φ: Monte-Carlo KL to the prior (reparameterized through d̂ with HRG)
-        log_prior = adv_lib.prior_log_prob(d_hat, hyper.sigma0)
-        kl = adv_lib.kl_monte_carlo(log_q, log_prior)
+        if config.kl_samples == "fresh":
+            z = adv_lib.base_points(batch.d.shape, step, hyper.d_max)
+            d_kl, log_q_kl = adv_lib.reparameterized(adversary, raw_adv, z, hyper.d_max)
+        else:
+            d_kl, log_q_kl = d_hat, log_q
+        log_prior = adv_lib.prior_log_prob(d_kl, hyper.sigma0)
+        kl = adv_lib.kl_monte_carlo(log_q_kl, log_prior)
         kl_mean = _masked_mean(kl, mask)
         if config.adversary_gradient == "hrg":
             loss_phi = hyper.beta * kl_mean
@@ -413,7 +430,7 @@ def learner(config: LiRAConfig) -> Learner:
         return total, metrics
 
     def train_step(state: LiRAState, batch: Batch):
-        grads, metrics = jax.grad(loss, has_aux=True)(state.params, state.hyper, batch)
+        grads, metrics = jax.grad(loss, has_aux=True)(state.params, state.hyper, batch, state.step)
         # A minibatch with no valid row (padding at the end of an epoch) must not move anything.
         any_valid = jnp.any(batch.mask)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)

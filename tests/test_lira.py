@@ -35,7 +35,8 @@ def test_config_validation_and_presets():
     for bad in (dict(rho=-1.0), dict(beta=-1e-3), dict(beta=float("nan")), dict(d_max=0.0),
                 dict(epsilon=0.0), dict(lam=1.5), dict(gamma=-0.1), dict(num_bins=1),
                 dict(flow="spline"), dict(adversary_gradient="reinforce"), dict(obs_dim=0),
-                dict(transformability=1.0), dict(lam=0.3, state_dependent_lambda=True)):
+                dict(transformability=1.0), dict(lam=0.3, state_dependent_lambda=True),
+                dict(kl_samples="stored"), dict(kl_samples="fresh", adversary_gradient="score")):
         with pytest.raises(ValueError, match="LiRAConfig"):
             lira.LiRAConfig(**{**dict(obs_dim=OBS, action_dim=ACT, disturbance_dim=DIST), **bad})
     with pytest.raises(ValueError, match="condition"):
@@ -58,6 +59,7 @@ def test_config_validation_and_presets():
             for c in ("nominal", "full", "proposal", "no_lira", "no_mmb")}
     assert len(same) == 1
     assert lira.preset("no_rnf", OBS, ACT, DIST).structure() != prop.structure()
+    assert lira.preset("proposal", OBS, ACT, DIST, kl_samples="fresh").structure() != prop.structure()
     assert lira.preset("no_hrg", OBS, ACT, DIST).structure() != prop.structure()
 
 
@@ -221,3 +223,38 @@ def test_lambda_tracks_disturbance_strength():
     # the gap settles at or somewhat below ρ = 1.5 (an inequality constraint; 3 seeds: 0.5, 1.1, 1.2)
     assert 0.3 < gap[1, half:].mean() < 1.5 + 0.5, gap[1, half:].mean()
     assert gap[0, -500:].mean() < 1.5  # weak: the constraint is never active
+
+
+def test_base_points_cover_the_box_and_move_between_steps():
+    z = A.base_points((256, 3), 7, 0.5)
+    assert z.shape == (256, 3) and float(jnp.min(z)) >= -0.5 and float(jnp.max(z)) < 0.5
+    # evenly spread: per-dimension mean ≈ 0 and std ≈ d_max/√3, far tighter than 256 random draws would give
+    np.testing.assert_allclose(np.asarray(jnp.mean(z, 0)), 0.0, atol=0.01)
+    np.testing.assert_allclose(np.asarray(jnp.std(z, 0)), 0.5 / np.sqrt(3), rtol=0.02)
+    assert float(jnp.max(jnp.abs(A.base_points((256, 3), 8, 0.5) - z))) > 0.1
+    assert A.base_points((4, 32, 3), 0, 1.0).shape == (4, 32, 3)
+
+
+def test_fresh_kl_samples_estimate_the_current_adversarys_kl():
+    """kl_samples="fresh" evaluates the Monte-Carlo KL at samples of the current adversary, so it estimates
+    KL(ϖ || prior) ≥ 0; the paper's buffer estimate, at stored d, is negative when the stored d are narrower than
+    the adversary (here: prior-scale d, and the adversary at its near-uniform start). The adversarial term is the
+    same in both (it always uses the stored d)."""
+    kw = dict(obs_dim=OBS, action_dim=ACT, disturbance_dim=DIST)
+    buf_cfg, fresh_cfg = lira.preset("proposal", **kw), lira.preset("proposal", **kw, kl_samples="fresh")
+    L_buf, L_fresh = lira.learner(buf_cfg), lira.learner(fresh_cfg)
+    h = buf_cfg.hyper()
+    st = L_buf.init(jax.random.key(0), h)
+    b = _batch(jax.random.key(1), n=256, d_scale=0.0)
+    b = b._replace(d=buf_cfg.sigma0 * jax.random.truncated_normal(jax.random.key(2), -3, 3, b.d.shape))
+    _, m_buf = L_buf.loss(st.params, h, b)
+    _, m_fresh = L_fresh.loss(st.params, h, b, 3)
+    assert float(m_buf["kl"]) < 0 < float(m_fresh["kl"])
+    for k in ("l_m", "l_a", "gap"):
+        np.testing.assert_allclose(float(m_fresh[k]), float(m_buf[k]), rtol=1e-6)
+    # the fresh KL's gradient reaches the adversary and pulls it toward the prior: a small step along it lowers the KL
+    g = jax.grad(lambda p: L_fresh.loss(p, h, b, 3)[1]["kl"])(st.params)
+    assert _norm(g["adversary"]) > 0
+    step = jax.tree.map(lambda p, d: p - 1e-3 * d / _norm(g["adversary"]), st.params["adversary"], g["adversary"])
+    _, m2 = L_fresh.loss({**st.params, "adversary": step}, h, b, 3)
+    assert float(m2["kl"]) < float(m_fresh["kl"])
