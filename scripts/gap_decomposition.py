@@ -81,6 +81,13 @@ def decompose(run_out: str, rows: int):
             # the slack's ε-insensitive loss tracks a median of the per-sample gap, λ's update its mean
             parts["total_median"] = float(np.median(totals))
             d = np.asarray(batch.d)
+            # by the disturbance's size: the rows whose largest |d_j| is beyond a quarter of the box bound
+            # (box-edge samples of the adversary) and their share of the summed gap
+            far = np.max(np.abs(d), axis=1) > 0.25 * float(g.hypers.d_max[i])
+            parts["rows_far_share"] = float(far.mean())
+            parts["gap_far_share"] = float(totals[far].sum() / totals.sum()) if totals.sum() != 0 else float("nan")
+            parts["gap_near_mean"] = float(totals[~far].mean()) if (~far).any() else float("nan")
+            parts["gap_far_mean"] = float(totals[far].mean()) if far.any() else float("nan")
             out.append({**lab, "episode": latest, "rows": n, "dscale": float(d.std(axis=0).mean()),
                         "prev_disturbance_per_dim": gap[layout["prev_disturbance"]].tolist(), **parts})
     return out
@@ -105,11 +112,13 @@ def main():
     out = args.out or f"results/gap_decomposition_{name}.json"
     parts = ["joint_angle", "joint_velocity", "prev_action", "prev_disturbance", "root_height", "root_pitch",
              "root_vx", "root_vz", "root_pitch_velocity", "reward", "total", "total_without_prev_disturbance",
-             "total_median"]
+             "total_median", "rows_far_share", "gap_far_share", "gap_near_mean", "gap_far_mean"]
     md = [f"# Light-robust gap by output dimension ({args.run_out}, episode {rows[0]['episode']})", "",
           f"Mean over each agent's last {rows[0]['rows']} stored transitions of ln p(s', r | s, a; d) − "
           "ln p(s', r | s, a), summed within each part of y = [s', r]; mean over seeds (nats). "
-          "`total_median`: the median over the transitions of the per-sample total. "
+          "`total_median`: the median over the transitions of the per-sample total. `rows_far_share`: the share of "
+          "the rows whose largest |d_j| exceeds a quarter of the box bound d_max; `gap_far_share`: their share of "
+          "the summed gap; `gap_near_mean` / `gap_far_mean`: the mean per-sample gap of the other rows / of them. "
           "`python scripts/gap_decomposition.py` regenerates it.", "",
           "| condition | seeds | d scale | " + " | ".join(parts) + " |", "|---" * (len(parts) + 3) + "|"]
     for cond in dict.fromkeys(r["condition"] for r in rows):
