@@ -102,8 +102,8 @@ def parse_args(argv=None):
                         "(the largest number that divides the group's agent count is used)")
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="jax_default_matmul_precision (default highest: full float32, also on GPUs); "
-                        "BF16_BF16_F32_X6 and TF32_TF32_F32_X3 (GPU only) are dot algorithms that reach float32 "
-                        "accuracy on tensor cores; default/high allow TF32 on GPUs")
+                        "BF16_BF16_F32_X6 (any platform) and TF32_TF32_F32_X3 (GPU only) are dot algorithms that "
+                        "reach float32 accuracy on GPU tensor cores; default/high allow TF32 on GPUs")
     p.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"],
                    help="the planner's model rollout: 'xla' (default), 'pallas' (one fused GPU kernel per planner "
                         "iteration, lira_jax.kernels; experimental, GPU only), 'pallas-interpret' (that kernel "

@@ -156,17 +156,24 @@ def ablation_claims(t3, stats):
     ablations = [c for c in ("proposal", "no_lira", "no_rnf", "no_hrg", "no_mmb") if have(c)]
     # -LiRA: the worst performance, a too conservative policy
     name, rule = ("-LiRA (no_lira) is the most conservative",
-                  "holds if no_lira has the lowest eq:metric of Proposal and the ablations run; 'partly' if only its "
-                  "nominal-noise test score is the lowest (needs Proposal or another ablation beside it)")
-    if have("no_lira") and len(ablations) >= 2 and "metric_stats" in t3["summary"]:
-        ms = {c: t3["summary"]["metric_stats"][c][0] for c in ablations if c in t3["summary"]["metric_stats"]}
-        nom = {c: stats("tail3", c, "nominal")[0] for c in ablations}
-        verdict = ("holds" if min(ms, key=ms.get) == "no_lira" else
-                   "partly" if min(nom, key=nom.get) == "no_lira" else "does not hold")
-        out.append((name, "Tail3 eq:metric: " + ", ".join(f"{c} {v:.0f}" for c, v in ms.items())
+                  "holds if no_lira has the lowest eq:metric of Proposal and the ablations run, its 95 % interval "
+                  "below every other mean; 'partly' if only its mean is the lowest, or only its nominal-noise test "
+                  "score; needs test results of no_lira and of Proposal or another ablation")
+    metric = t3["summary"].get("metric_stats", {}) if t3 else {}
+    tested = [c for c in ablations if c in metric and np.isfinite(metric[c][0])]
+    if "no_lira" in tested and len(tested) >= 2:
+        ms = {c: metric[c] for c in tested}
+        nom = {c: stats("tail3", c, "nominal")[0] for c in tested}
+        m, h = ms["no_lira"]
+        lowest = min(ms, key=lambda c: ms[c][0]) == "no_lira"
+        clear = lowest and all(m + h < v[0] for c, v in ms.items() if c != "no_lira")
+        nom_lowest = all(np.isfinite(list(nom.values()))) and min(nom, key=nom.get) == "no_lira"
+        verdict = "holds" if clear else "partly" if lowest or nom_lowest else "does not hold"
+        out.append((name, "Tail3 eq:metric: " + ", ".join(f"{c} {_fmt(*v)}" for c, v in ms.items())
                     + "; nominal-noise test score: " + ", ".join(f"{c} {v:.0f}" for c, v in nom.items()), verdict, rule))
     else:
-        out.append((name, "no Tail3 `no_lira` run beside Proposal or another ablation", "not run", rule))
+        out.append((name, "no test results of a Tail3 `no_lira` run beside Proposal or another ablation",
+                    "not run", rule))
     # -RNF: the gap is not reduced even with λ → 1
     name, rule = ("-RNF violates the constraint even with λ → 1",
                   f"holds if no_rnf's final λ ≥ {LAMBDA_HIGH} and its final gap > ρ = {RHO} (final: the seed mean "
@@ -196,18 +203,20 @@ def ablation_claims(t3, stats):
         out.append((name, "no Tail3 `no_hrg` run (with Nominal for the prior's scale)", "not run", rule))
     # -MMB: λ drifts to 1, less robust than Proposal at the strongest disturbance
     name, rule = ("-MMB drifts to λ → 1 and is less robust at the strongest disturbance",
-                  f"holds if no_mmb's final λ ≥ {LAMBDA_HIGH} and its k = 6 test score is below Proposal's; "
-                  "'partly' if one of the two")
-    if have("no_mmb") and have("proposal"):
+                  f"holds if no_mmb's final λ ≥ {LAMBDA_HIGH} and its k = 6 test score is below Proposal's by more "
+                  "than the larger of their 95 % half-widths; 'partly' if one of the two; needs both test results")
+    k6, k6p = ((stats("tail3", c, "brownian6") if t3 and c in t3["summary"].get("stats", {}) else (np.nan, np.nan))
+               for c in ("no_mmb", "proposal"))
+    if have("no_mmb") and have("proposal") and np.isfinite(k6[0]) and np.isfinite(k6p[0]):
         lam = _final(t3, "no_mmb", "lambda")
-        k6, k6p = stats("tail3", "no_mmb", "brownian6")[0], stats("tail3", "proposal", "brownian6")[0]
-        n = int(lam >= LAMBDA_HIGH) + int(k6 < k6p)
+        less_robust = k6p[0] - k6[0] > max(k6[1], k6p[1])
+        n = int(lam >= LAMBDA_HIGH) + int(less_robust)
         verdict = "holds" if n == 2 else "partly" if n == 1 else "does not hold"
-        out.append((name, f"Tail3 no_mmb: final λ {lam:.3f}, k=6 test score {k6:.0f} (Proposal {k6p:.0f}); "
+        out.append((name, f"Tail3 no_mmb: final λ {lam:.3f}, k=6 test score {_fmt(*k6)} (Proposal {_fmt(*k6p)}); "
                     f"nominal noise {stats('tail3', 'no_mmb', 'nominal')[0]:.0f} (Proposal "
                     f"{stats('tail3', 'proposal', 'nominal')[0]:.0f})", verdict, rule))
     else:
-        out.append((name, "no Tail3 `no_mmb` run beside Proposal", "not run", rule))
+        out.append((name, "no test results of a Tail3 `no_mmb` run beside Proposal", "not run", rule))
     return out
 
 
