@@ -8,6 +8,7 @@
 #   3. the policy step with the XLA rollout at the float32-accurate dot algorithms BF16_BF16_F32_X6 and
 #      TF32_TF32_F32_X3 (tensor cores), their actions against float32's;
 #   4. one training episode, 36 agents, xla vs pallas (collection and learning seconds; EPISODES=0 skips it).
+# BRIEF=1 runs steps 1 and 3 only (about 5 minutes less).
 # Every step has a timeout (a compile that hangs must not eat the command). Results, with every step's whole log (<step>.log), packed into $OUT/kernel_check.tgz (at most 8 files come back):
 # bench_kernel_gpu.{json,md}, bp_<rollout or precision>.{json,md}, act_<rollout or precision>.npz, profile_policy_gpu.{jsonl,md},
 # bench_episode_<rollout>.{json,md}.
@@ -19,9 +20,11 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 O=/tmp/kernel_out; rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
 pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/kernel_check.tgz" -C "$O" .; fi; }  # after every step
 nvidia-smi -L
+if [ "${BRIEF:-0}" != 1 ]; then  # BRIEF=1: only the policy-step comparisons (steps 1 and 3)
 timeout 150 python3 scripts/bench_kernel.py --blocks 32 64 128 --warps 4 8 --out "$O/bench_kernel_gpu.json" 2>&1 \
   | tee "$O/bench_kernel.log" | grep -v -i warn | tail -9
 pack
+fi
 for r in xla pallas; do
   timeout 150 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
     --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" 2>&1 | tee "$O/bp_$r.log" | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
@@ -46,11 +49,13 @@ for f in sorted(glob.glob(f"{o}/act_*.npz")):
     except Exception as e:  # a case failed above
         print(f"{name}: no comparison:", e)
 PY
+if [ "${BRIEF:-0}" != 1 ]; then
 cp results/profile_policy_gpu.jsonl "$O/" 2>/dev/null
 timeout 120 python3 scripts/profile_policy.py --label pallas --rollout pallas --out "$O/profile_policy_gpu.jsonl" 2>&1 \
   | tee "$O/profile_pallas.log" | grep -v -i warn | tail -2
 pack
-for r in $([ "${EPISODES:-1}" = 0 ] || echo xla pallas); do  # EPISODES=0 skips the episode benchmark
+fi
+for r in $([ "${EPISODES:-1}" = 0 ] || [ "${BRIEF:-0}" = 1 ] || echo xla pallas); do  # EPISODES=0 skips the episode benchmark
   timeout 120 python3 scripts/bench_episode.py --agents 36 --collect host --steps 500 --fill 50000 --rollout $r \
     --out "$O/bench_episode_$r.json" 2>&1 | tee "$O/bench_episode_$r.log" | grep -v -i warn | grep "^| host" | tail -2
   pack
