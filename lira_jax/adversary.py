@@ -71,18 +71,18 @@ def hrg(adv: Adversary, raw, d, d_max) -> HRGOut:
     The base sample must be stop-gradient: without it d̂ ≡ d as a function of φ and the gradient is
     zero. The uniform base contributes no gradient, so ln ϖ(d̂|s;φ) = Σ[−ln(2 d_max) − ln g'(z)].
     """
-    kw = dict(kind="box", num_bins=adv.num_bins, bound=d_max, alpha=adv.transformability)
-    z, _ = flows.transform(d, raw, inverse=True, **kw)
-    d_hat, logdet = flows.transform(sg(z), raw, **kw)
-    lp = jnp.sum(-logdet - jnp.log(2.0 * d_max), axis=-1)
-    return HRGOut(d_hat, lp)
+    z, _ = flows.transform(d, raw, inverse=True, **_box_kw(adv, d_max))
+    return reparameterized(adv, raw, sg(z), d_max)
+
+
+def _box_kw(adv: Adversary, d_max) -> dict:
+    return dict(kind="box", num_bins=adv.num_bins, bound=d_max, alpha=adv.transformability)
 
 
 def reparameterized(adv: Adversary, raw, z, d_max) -> HRGOut:
     """d = g(z; s, φ) for given base points z ∈ [−d_max, d_max]^k, with ln ϖ(d | s; φ); the gradient reaches φ
     through d and the density (the reparameterization gradient of fresh samples; ``kl_samples="fresh"``)."""
-    kw = dict(kind="box", num_bins=adv.num_bins, bound=d_max, alpha=adv.transformability)
-    d, logdet = flows.transform(z, raw, **kw)
+    d, logdet = flows.transform(z, raw, **_box_kw(adv, d_max))
     return HRGOut(d, jnp.sum(-logdet - jnp.log(2.0 * d_max), axis=-1))
 
 
