@@ -91,6 +91,10 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=None,
                    help="worker threads of the native-MuJoCo physics (default: a quarter of the CPU count, 1 to 4); "
                         "does not change any result")
+    p.add_argument("--host-wait", default="block", choices=("block", "spin", "auto"),
+                   help="how the native-MuJoCo driver waits for each action: 'block' (sleep in device_get), "
+                        "'spin' (poll, so the physics starts sooner), 'auto' (spin on accelerators); does not "
+                        "change any result")
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
@@ -261,7 +265,7 @@ def resolve(args) -> dict:
             "eval_backend": args.eval_backend, "out": args.out,
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
             "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
-            "threads": args.threads, "eval_reserve": args.eval_reserve, "rollout": args.rollout,
+            "threads": args.threads, "host_wait": args.host_wait, "eval_reserve": args.eval_reserve, "rollout": args.rollout,
             "lira_overrides": args.overrides}
 
 
@@ -354,7 +358,8 @@ def group_setups(resolved: dict, tasks=None):
                                   unroll=True)
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
-                             collect=collect, checkpoint_every=s.checkpoint_every)
+                             collect=collect, checkpoint_every=s.checkpoint_every,
+                             host_wait=resolved.get("host_wait", "block"))
     for task in (resolved["tasks"] if tasks is None else tasks):
         def make_env(backend):
             threads = resolved.get("threads")
@@ -389,7 +394,7 @@ def group_setups(resolved: dict, tasks=None):
                   # the episode count (and with it the buffer size of the smaller presets) and the
                   # checkpoint interval may change on --resume: a run can be extended
                   "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
-                            if k not in ("episodes", "checkpoint_every", "buffer_capacity")},
+                            if k not in ("episodes", "checkpoint_every", "buffer_capacity", "host_wait")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"], "rollout": rollout}
             yield GroupSetup(task=task, name=gname, dir=os.path.join(resolved["out"], task, gname), agent=agent,
                              trainer=trainer, env=env, env_eval=env_eval,

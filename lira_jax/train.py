@@ -36,6 +36,7 @@ from lira_jax import buffer as buffer_lib
 from lira_jax import lira
 
 COLLECTORS = ("host", "jit")
+HOST_WAITS = ("block", "spin", "auto")
 
 
 class Transition(NamedTuple):
@@ -60,6 +61,11 @@ class TrainConfig:
     collect: str = "host"
     explore: bool = True
     checkpoint_every: int = 1
+    # host driver: how the loop waits for each control step's action. "block": jax.device_get sleeps until
+    # the device is done; "spin": poll the result (the calling thread stays awake, so the physics that follows
+    # starts sooner); "auto": spin on accelerators, block on a CPU (where a spinning thread would take a core
+    # from XLA's own). Results never depend on it.
+    host_wait: str = "block"
 
     def __post_init__(self):
         for f in ("episodes", "episode_length", "buffer_capacity", "batch_size", "replay_chunk",
@@ -69,6 +75,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{f}: got {v!r}; allowed: an integer >= 1")
         if self.collect not in COLLECTORS:
             raise ValueError(f"TrainConfig.collect: got {self.collect!r}; allowed: {COLLECTORS}")
+        if self.host_wait not in HOST_WAITS:
+            raise ValueError(f"TrainConfig.host_wait: got {self.host_wait!r}; allowed: {HOST_WAITS}")
         if self.episode_length > self.buffer_capacity:
             raise ValueError(f"TrainConfig.episode_length={self.episode_length} exceeds "
                              f"buffer_capacity={self.buffer_capacity}")
@@ -146,10 +154,14 @@ def _check_keys(keys, batch_shape):
 
 def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
                  disturbances: Optional[np.ndarray] = None, progress: Optional[Callable] = None,
-                 mesh=None) -> tuple:
+                 mesh=None, wait: str = "block") -> tuple:
     """Native-MuJoCo driver: ``step_fn(carry, obs, keys, t) -> (carry, action, d)`` is jitted; the env runs
     on the host. ``keys`` (shape ``batch_shape``): one key per episode, for its initial state and its
-    policy. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances)."""
+    policy. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances). ``wait``: see
+    :attr:`TrainConfig.host_wait`."""
+    if wait not in HOST_WAITS:
+        raise ValueError(f"rollout_host: wait={wait!r}; allowed: {HOST_WAITS}")
+    spin = wait == "spin" or (wait == "auto" and jax.default_backend() != "cpu")
     b = int(np.prod(batch_shape))
     _check_keys(keys, batch_shape)
     env_state = env.reset_batch(_fold_in(keys, 0).reshape(b), b)
@@ -165,6 +177,9 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
         o = obs[t].reshape(tuple(batch_shape) + (env.obs_size,))
         o = shard_agents(o, mesh) if mesh is not None else jnp.asarray(o)
         carry, a, d = step_fn(carry, o, policy_keys, t)
+        if spin:
+            while not a.is_ready():  # one program computes a and d: both are ready together
+                time.sleep(0)  # lets other Python threads (a checkpoint write) take the GIL
         a, d = jax.device_get((a, d))  # one synchronisation for both
         a = a.reshape(b, -1)
         d = d.reshape(b, -1) if disturbances is None else disturbances[:, t]
@@ -282,7 +297,8 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
             a = jax.tree.leaves(hyper)[0].shape[0]
             planner = shard_agents(_planner_init(agent, (a,)), mesh)
             carry, ro = rollout_host(env, step_host, (params, hyper, planner), keys, (a,),
-                                     config.episode_length, progress=progress, mesh=mesh)
+                                     config.episode_length, progress=progress, mesh=mesh,
+                                     wait=config.host_wait)
             return carry[2], ro
     else:
         @jax.jit

@@ -24,7 +24,7 @@ from lira_jax.sweep import MATMUL_PRECISIONS  # noqa: E402
 
 
 def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None,
-          rollout: str = "xla"):
+          rollout: str = "xla", wait: str = "block"):
     import jax
     import numpy as np
 
@@ -39,7 +39,7 @@ def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, tas
     ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates, unroll=True), rollout=rollout)
     cap = max(fill, steps) + steps
     tr = train.make_trainer(ag, env, train.TrainConfig(episodes=1, episode_length=steps, buffer_capacity=cap,
-                                                        collect=collect, replay_chunk=64))
+                                                        collect=collect, replay_chunk=64, host_wait=wait))
     st = tr.init(jax.random.split(jax.random.key(0), agents), lira.stack_hypers([c.hyper() for c in cfgs]))
     t0 = time.perf_counter()
     st, _ = tr.collect(st, jax.random.split(jax.random.key(1), agents))
@@ -88,6 +88,8 @@ def main():
     ap.add_argument("--threads", type=int, default=None, help="native physics worker threads (host driver)")
     ap.add_argument("--precision", default="highest", choices=MATMUL_PRECISIONS)
     ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"])
+    ap.add_argument("--wait", nargs="+", default=["block"], choices=["block", "spin"],
+                    help="host driver: how the loop waits for each action (TrainConfig.host_wait); several compare")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     import jax
@@ -96,15 +98,18 @@ def main():
     dev = jax.devices()[0]
     rows = []
     for collect in args.collect:
-        for a in args.agents:
-            r = bench(a, collect, args.steps, args.fill, args.candidates, args.task, args.threads, args.rollout)
-            print(json.dumps(r), flush=True)
-            rows.append(r)
-    for collect in args.collect:
-        base = next((r for r in rows if r["collect"] == collect and r["agents"] == 1), None)
-        for r in rows:
-            if base and r["collect"] == collect:
-                r["speedup_vs_1_agent"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
+        for wait in (args.wait if collect == "host" else ["block"]):
+            for a in args.agents:
+                r = bench(a, collect, args.steps, args.fill, args.candidates, args.task, args.threads,
+                          args.rollout, wait)
+                r["wait"] = wait
+                print(json.dumps(r), flush=True)
+                rows.append(r)
+    for r in rows:
+        base = next((b for b in rows if (b["collect"], b["wait"]) == (r["collect"], r["wait"]) and b["agents"] == 1),
+                    None)
+        if base:
+            r["speedup_vs_1_agent"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
     out = args.out or f"results/bench_episode_{dev.platform}.json"
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
                 matmul_precision=args.precision, cpu_count=os.cpu_count(), planner="unrolled", rollout=args.rollout)
@@ -112,11 +117,11 @@ def main():
           f"rollout {args.rollout})", "",
           f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
           f"over {args.fill} rows per agent in minibatches of 32.", "",
-          "| driver | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "
+          "| driver | wait | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "
           "agent-episodes/s | speed-up vs 1 |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['collect']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
+        md.append(f"| {r['collect']} | {r['wait']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
                   f"{r['control_steps_per_s']:.0f} | "
                   f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
                   f"{r.get('speedup_vs_1_agent', float('nan')):.1f} |")

@@ -343,3 +343,35 @@ def test_episode_stats_robust_scale_follows_the_core_and_std_the_tails():
     np.testing.assert_allclose(st["dscale_robust"], [0.2 / 3, 0.2 / 3], rtol=0.08)
     assert abs(st["dscale"][0] - 0.2 / 3) < 0.005 and st["dscale"][1] > 0.2
 
+
+
+def test_host_driver_spin_wait_gives_the_same_episode_and_bad_modes_are_refused():
+    """The host driver's ``wait="spin"`` (poll the action instead of sleeping in ``device_get``) changes only
+    when the loop wakes, not what it computes."""
+    import jax
+    import jax.numpy as jnp
+
+    import envs.worm as worm
+    from lira_jax import train
+
+    env = worm.make("tail3", "mujoco", nthread=1)
+    w = jnp.asarray(np.random.default_rng(0).normal(size=(env.obs_size, env.action_size + env.disturbance_size)),
+                    jnp.float32) / 5
+
+    @jax.jit
+    def step_fn(carry, obs, keys, t):
+        y = jnp.tanh(obs @ w) + 0.1 * jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, t), (7,)))(keys)
+        return carry + 1, y[:, :env.action_size], 0.3 * y[:, env.action_size:]
+
+    keys = jax.random.split(jax.random.key(3), 2)
+    outs = {m: train.rollout_host(env, step_fn, jnp.int32(0), keys, (2,), 20, wait=m)
+            for m in ("block", "spin", "auto")}
+    for m in ("spin", "auto"):
+        assert int(outs[m][0]) == 20
+        for x, y in zip(outs["block"][1][:4], outs[m][1][:4]):
+            np.testing.assert_array_equal(x, y)
+    assert np.abs(outs["block"][1].action).max() > 0.1  # the policy did act
+    with pytest.raises(ValueError, match="wait='sleep'; allowed"):
+        train.rollout_host(env, step_fn, jnp.int32(0), keys, (2,), 2, wait="sleep")
+    with pytest.raises(ValueError, match="host_wait: got 'x'; allowed"):
+        train.TrainConfig(host_wait="x")
