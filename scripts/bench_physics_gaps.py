@@ -6,7 +6,9 @@ For each thread count: ms per control step of ``env.step_batch`` for 36 worms, (
 
 ``--impl rollout`` adds the same control step through ``mujoco.rollout`` (its C++ thread pool, kept alive
 across calls; the full physics state and the solver warm start in, the state out). An experiment, not a
-driver: it loses the warm start between control steps, so it is not bitwise the env's physics.
+driver: ``mujoco.rollout`` returns no warm start, and with the env's 6 solver iterations the warm start matters
+(restarting each control step cold, the joint angles of 36 random-torque worms differ from ``step_batch``'s by
+0.02 rad after 10 control steps and 0.2 rad after 50), so it times the pool, not a usable replacement.
 
     python scripts/bench_physics_gaps.py [--threads 1 2 4 8] [--gap-ms 5] [--impl step_batch rollout]
         [--out results/physics_gaps_<host>.json]
