@@ -105,8 +105,8 @@ def main():
     md = [f"# Native physics after a pause ({os.cpu_count()} CPU cores, {args.batch} worms, gap "
           f"{args.gap_ms:g} ms)", "", "ms per control step (median)", "",
           "| physics | threads | back to back | after sleep | after busy-wait |", "|---|---|---|---|---|"]
-    for impl, nth in sorted({(r.get("impl", "step_batch"), r["threads"]) for r in rows}):
-        v = {r["mode"]: r["median_ms"] for r in rows if r["threads"] == nth and r.get("impl", "step_batch") == impl}
+    for impl, nth in sorted({(r["impl"], r["threads"]) for r in rows}):
+        v = {r["mode"]: r["median_ms"] for r in rows if (r["impl"], r["threads"]) == (impl, nth)}
         md.append(f"| {impl} | {nth} | {v['back_to_back']:.2f} | {v['after_sleep']:.2f} | {v['after_spin']:.2f} |")
     write_results(out, dict(info=info, rows=rows), md)
 

@@ -344,7 +344,6 @@ def test_episode_stats_robust_scale_follows_the_core_and_std_the_tails():
     assert abs(st["dscale"][0] - 0.2 / 3) < 0.005 and st["dscale"][1] > 0.2
 
 
-
 def test_host_driver_spin_wait_gives_the_same_episode_and_bad_modes_are_refused():
     """The host driver's ``wait="spin"`` (poll the action instead of sleeping in ``device_get``) changes only
     when the loop wakes, not what it computes."""
