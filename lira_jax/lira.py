@@ -37,11 +37,12 @@ from typing import Any, Callable, NamedTuple, Optional
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from lira_jax import adversary as adv_lib
 from lira_jax import constraints
-from lira_jax.model import WorldModel, log_prob_aware, log_prob_marginal, normalize_state
+from lira_jax.model import WorldModel, gap_per_dim, log_prob_aware, log_prob_marginal, normalize_state
 from lira_jax.nn import common_mlp
 from lira_jax.optim import adaterm
 
@@ -68,6 +69,11 @@ class LiRAConfig:
         stored disturbances through HRG) or "fresh" (an experiment, not the paper: at base points of the
         current adversary, reparameterized, one per minibatch row; needs adversary_gradient="hrg";
         docs/deviations.md). The adversarial term ℓ^a always uses the stored d.
+      gap_exclude: indices into y = [s', r] left out of the light-robust gap of eq:light_robust (the gap
+        that λ, the slack Δ and the logged ``gap`` see); ``()`` = every dimension (the paper). An experiment,
+        not the paper (docs/deviations.md): e.g. the worm's observation dimensions that copy the previous
+        disturbance (``sweep --set gap_exclude=prev_disturbance``). The models' likelihoods keep every
+        dimension.
     Numbers (vmappable across agents):
       rho: tolerance ρ ≥ 0 of eq:light_robust (paper 1.5).
       beta: prior regularization gain β ≥ 0 (1e-3 scalar λ, 5e-3 state-dependent λ); ``math.inf``
@@ -98,6 +104,7 @@ class LiRAConfig:
     input_shift: tuple = ()
     input_scale: tuple = ()
     output_scale: tuple = ()
+    gap_exclude: tuple = ()
     # numbers
     rho: float = 1.5
     beta: float = 1e-3
@@ -151,6 +158,11 @@ class LiRAConfig:
                  f, f"an empty tuple or a tuple of {n} finite numbers")
         for f in ("input_scale", "output_scale"):
             need(all(x > 0 for x in getattr(self, f)), f, "positive numbers")
+        y_dim = self.obs_dim + self.reward_dim
+        need(isinstance(self.gap_exclude, tuple) and len(set(self.gap_exclude)) == len(self.gap_exclude)
+             and all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < y_dim for i in self.gap_exclude)
+             and len(self.gap_exclude) < y_dim,
+             "gap_exclude", f"a tuple of distinct integers in [0, {y_dim}) that leaves at least one dimension")
         need(not self.input_shift or self.input_scale, "input_shift", "empty unless input_scale is given")
         if self.state_dependent_lambda and self.lam is not None:
             raise ValueError("LiRAConfig.state_dependent_lambda=True needs lam=None (a learned λ(s; ζ)); "
@@ -167,7 +179,7 @@ class LiRAConfig:
         """The fields that change the compiled program; configs with equal structure can be vmapped."""
         names = ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "flow", "adversary_gradient",
                  "kl_samples", "state_dependent_lambda", "num_bins", "rnf_bound", "transformability",
-                 "residual_model", "learning_rate", "input_shift", "input_scale", "output_scale")
+                 "residual_model", "learning_rate", "input_shift", "input_scale", "output_scale", "gap_exclude")
         return tuple((n, getattr(self, n)) for n in names)
 
     def hyper(self) -> "LiRAHyper":
@@ -405,7 +417,12 @@ def learner(config: LiRAConfig) -> Learner:
         loss_adv = hyper.learn_adversary * (loss_phi + loss_score)
 
         # λ and the slack (eq:light_robust, eq:slack, Alg. 1)
-        gap = sg(constraints.light_robust_gap(lp_a, lp_m))
+        gap = constraints.light_robust_gap(lp_a, lp_m)
+        if config.gap_exclude:  # an experiment (docs/deviations.md): the gap without these dimensions of y
+            ex = np.asarray(config.gap_exclude)
+            gap = gap - jnp.sum(gap_per_dim(model, y[..., ex], loc[..., ex], scale[..., ex], raw_rnf[..., ex, :]),
+                                axis=-1)
+        gap = sg(gap)
         delta = constraints.slack(slack_net.apply(params["slack"], norm(batch.s))[..., 0], hyper.slack_max)
         residual = constraints.light_robust_residual(gap, hyper.rho, delta)
         loss_lambda = hyper.learn_lambda * constraints.lambda_loss(lam_n, residual, mask)

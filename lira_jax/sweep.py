@@ -239,12 +239,43 @@ def parse_overrides(items, conditions) -> dict:
         if name in _NOT_SETTABLE or name not in fields:
             allowed = sorted(fields - set(_NOT_SETTABLE))
             raise UsageError(f"--set {name}: not a settable LiRAConfig field; allowed: {', '.join(allowed)}")
-        out[name] = _parse_value(value)
+        out[name] = value.strip() if name == "gap_exclude" else _parse_value(value)
+        if name == "gap_exclude":
+            gap_exclude_indices("tail3", out[name])  # the part names are the same on every task
     for c in conditions:  # the config validates its fields (ranges, combinations) without compiling anything
         try:
-            lira.preset(c, 26, 4, 3, **out)
+            lira.preset(c, 26, 4, 3, **task_overrides("tail3", out))
         except (ValueError, TypeError) as e:
             raise UsageError(f"--set {', '.join(items)} with condition {c}: {e}")
+    return out
+
+
+def gap_exclude_indices(task: str, text: str) -> tuple:
+    """``--set gap_exclude=PART[,PART...]`` → the indices of y = [s', r] that the light-robust gap leaves out.
+
+    PART: a name of ``envs.worm.observation_layout`` (e.g. ``prev_disturbance``, the dimensions that copy the
+    previous control step's disturbance) or ``reward``; ``none`` or empty: every dimension (the paper).
+    """
+    import envs.worm as worm
+
+    layout = worm.observation_layout(task)
+    y_dim = 3 * worm.TASK_JOINTS[task] + 5 + 1
+    layout["reward"] = slice(y_dim - 1, y_dim)
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if [n.lower() for n in names] in ([], ["none"]):
+        return ()
+    bad = [n for n in names if n not in layout]
+    if bad or len(set(names)) != len(names):
+        raise UsageError(f"--set gap_exclude={text!r}: expected distinct names from {', '.join(layout)} "
+                         "(comma-separated) or none")
+    return tuple(sorted(i for n in names for i in range(y_dim)[layout[n]]))
+
+
+def task_overrides(task: str, overrides: dict) -> dict:
+    """The ``--set`` overrides as LiRAConfig fields for ``task`` (part names of gap_exclude → indices)."""
+    out = dict(overrides)
+    if "gap_exclude" in out:
+        out["gap_exclude"] = gap_exclude_indices(task, str(out["gap_exclude"]))
     return out
 
 
@@ -368,7 +399,7 @@ def group_setups(resolved: dict, tasks=None):
         env = make_env(train_b)
         env_eval = env if eval_b == train_b else make_env(eval_b)
         overrides = worm.normalization(task) if resolved.get("normalize", True) else {}
-        overrides.update(resolved.get("lira_overrides") or {})
+        overrides.update(task_overrides(task, resolved.get("lira_overrides") or {}))
         groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size,
                            **overrides)
         for gname, members in groups.items():

@@ -9,7 +9,7 @@ import pytest
 
 from lira_jax import adversary as A
 from lira_jax import constraints, lira, synthetic
-from lira_jax.model import log_prob_aware
+from lira_jax.model import WorldModel, gap_per_dim, log_prob_aware
 
 OBS, ACT, DIST = 3, 2, 2
 
@@ -233,6 +233,38 @@ def test_base_points_cover_the_box_and_move_between_steps():
     np.testing.assert_allclose(np.asarray(jnp.std(z, 0)), 0.5 / np.sqrt(3), rtol=0.02)
     assert float(jnp.max(jnp.abs(A.base_points((256, 3), 8, 0.5) - z))) > 0.1
     assert A.base_points((4, 32, 3), 0, 1.0).shape == (4, 32, 3)
+
+
+def test_gap_exclude_leaves_exactly_those_dimensions_out_of_the_gap():
+    """gap_exclude (an experiment): the logged gap, and so the residual that λ and the slack see, is the sum of
+    the per-dimension gaps of the other dimensions of y = [s', r]; the models' losses keep every dimension."""
+    kw = dict(obs_dim=OBS, action_dim=ACT, disturbance_dim=DIST)
+    for bad in ((4,), (0, 0), (0, 1, 2, 3), ("0",), (True,), [0]):  # y has OBS + 1 = 4 dimensions
+        with pytest.raises(ValueError, match="gap_exclude"):
+            lira.preset("proposal", **kw, gap_exclude=bad)
+    full_cfg, ex_cfg = lira.preset("proposal", **kw), lira.preset("proposal", **kw, gap_exclude=(0, 3))
+    assert ex_cfg.structure() != full_cfg.structure()
+    L_full, L_ex = lira.learner(full_cfg), lira.learner(ex_cfg)
+    h = full_cfg.hyper()
+    st = L_full.init(jax.random.key(0), h)
+    # move the flow away from its initialization, so that every dimension carries some gap
+    leaves, tdef = jax.tree.flatten(st.params["model"])
+    keys = jax.random.split(jax.random.key(5), len(leaves))
+    model = tdef.unflatten([x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    params = {**st.params, "model": model}
+    b = _batch(jax.random.key(1), n=64)
+    _, m_full = L_full.loss(params, h, b)
+    _, m_ex = L_ex.loss(params, h, b)
+    y = jnp.concatenate([b.s_next, b.r], axis=-1)
+    loc, scale = L_full.model.apply(model, b.s, b.a, method=WorldModel.marginal)
+    per = gap_per_dim(L_full.model, y, loc, scale, L_full.model.apply(model, b.d, method=WorldModel.rnf_params))
+    left_out = float(jnp.mean(per[:, 0] + per[:, 3]))
+    assert abs(left_out) > 1e-2
+    np.testing.assert_allclose(float(m_full["gap"]), float(jnp.mean(per.sum(-1))), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(m_ex["gap"]), float(jnp.mean(per[:, 1] + per[:, 2])), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(m_full["residual"] - m_ex["residual"]), left_out, rtol=1e-4, atol=1e-5)
+    for k in ("l_m", "l_a", "kl"):
+        np.testing.assert_allclose(float(m_ex[k]), float(m_full[k]), rtol=1e-6)
 
 
 def test_fresh_kl_samples_estimate_the_current_adversarys_kl():

@@ -233,12 +233,29 @@ def test_cli_rejects_bad_arguments_before_compiling(capsys):
                         (["--threads", "0"], "--threads"), (["--set", "bogus=1"], "not a settable"),
                         (["--set", "rho=-1"], "LiRAConfig.rho"), (["--set", "rho"], "FIELD=VALUE"),
                         (["--set", "obs_dim=3"], "not a settable"),
+                        (["--set", "gap_exclude=prev_torque"], "gap_exclude"),
                         (["--matmul-precision", "TF32_TF32_F32_X3"], "needs a GPU"),
                         (["--matmul-precision", "F16"], "--matmul-precision")):
         with pytest.raises(SystemExit) as e:
             sweep.parse_args(bad)
         assert e.value.code == 2
         assert needle in capsys.readouterr().err
+
+
+def test_gap_exclude_part_names_become_each_tasks_indices():
+    """--set gap_exclude=prev_disturbance names observation parts; each task gets its own indices of y = [s', r]
+    (the tail joints' previous torques, which copy d), and the text is what sweep.json records."""
+    from envs import worm
+    from lira_jax import sweep
+
+    assert sweep.parse_args(["--set", "gap_exclude=prev_disturbance"]).overrides == {"gap_exclude": "prev_disturbance"}
+    for task, n in worm.TASK_JOINTS.items():
+        got = sweep.task_overrides(task, {"gap_exclude": "prev_disturbance", "rho": 2.0})
+        assert got["rho"] == 2.0
+        assert got["gap_exclude"] == tuple(range(2 * n + worm.N_HEAD_JOINTS, 3 * n))
+        assert len(got["gap_exclude"]) == n - worm.N_HEAD_JOINTS
+        assert sweep.gap_exclude_indices(task, "reward,root_vx") == (3 * n + 2, 3 * n + 5)
+        assert sweep.gap_exclude_indices(task, "none") == ()
 
 
 def test_set_overrides_a_field_of_every_condition_and_is_part_of_the_fingerprint(tmp_path, cache_dir):
