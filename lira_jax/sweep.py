@@ -239,9 +239,8 @@ def parse_overrides(items, conditions) -> dict:
         if name in _NOT_SETTABLE or name not in fields:
             allowed = sorted(fields - set(_NOT_SETTABLE))
             raise UsageError(f"--set {name}: not a settable LiRAConfig field; allowed: {', '.join(allowed)}")
+        # gap_exclude keeps its part names (the same on every task; task_overrides checks them below)
         out[name] = value.strip() if name == "gap_exclude" else _parse_value(value)
-        if name == "gap_exclude":
-            gap_exclude_indices("tail3", out[name])  # the part names are the same on every task
     for c in conditions:  # the config validates its fields (ranges, combinations) without compiling anything
         try:
             lira.preset(c, 26, 4, 3, **task_overrides("tail3", out))
@@ -259,7 +258,7 @@ def gap_exclude_indices(task: str, text: str) -> tuple:
     import envs.worm as worm
 
     layout = worm.observation_layout(task)
-    y_dim = 3 * worm.TASK_JOINTS[task] + 5 + 1
+    y_dim = max(sl.stop for sl in layout.values()) + 1  # the observation, then the reward
     layout["reward"] = slice(y_dim - 1, y_dim)
     names = [n.strip() for n in text.split(",") if n.strip()]
     if [n.lower() for n in names] in ([], ["none"]):
