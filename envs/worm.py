@@ -166,6 +166,14 @@ def observation_layout(task: str = "tail3") -> dict[str, slice]:
     return layout
 
 
+def output_layout(task: str = "tail3") -> dict[str, slice]:
+    """Index ranges of a world model's output y = [s', r]: :func:`observation_layout`, then ``reward``."""
+    layout = observation_layout(task)
+    n_obs = max(sl.stop for sl in layout.values())
+    layout["reward"] = slice(n_obs, n_obs + 1)
+    return layout
+
+
 # ----------------------------------------------------------------------------------------------------
 # MJCF
 # ----------------------------------------------------------------------------------------------------

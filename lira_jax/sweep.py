@@ -239,8 +239,7 @@ def parse_overrides(items, conditions) -> dict:
         if name in _NOT_SETTABLE or name not in fields:
             allowed = sorted(fields - set(_NOT_SETTABLE))
             raise UsageError(f"--set {name}: not a settable LiRAConfig field; allowed: {', '.join(allowed)}")
-        # gap_exclude keeps its part names (the same on every task; task_overrides checks them below)
-        out[name] = value.strip() if name == "gap_exclude" else _parse_value(value)
+        out[name] = _parse_value(value)
     for c in conditions:  # the config validates its fields (ranges, combinations) without compiling anything
         try:
             lira.preset(c, 26, 4, 3, **task_overrides("tail3", out))
@@ -252,14 +251,13 @@ def parse_overrides(items, conditions) -> dict:
 def gap_exclude_indices(task: str, text: str) -> tuple:
     """``--set gap_exclude=PART[,PART...]`` → the indices of y = [s', r] that the light-robust gap leaves out.
 
-    PART: a name of ``envs.worm.observation_layout`` (e.g. ``prev_disturbance``, the dimensions that copy the
-    previous control step's disturbance) or ``reward``; ``none`` or empty: every dimension (the paper).
+    PART: a name of ``envs.worm.output_layout`` (e.g. ``prev_disturbance``, the dimensions that copy the
+    previous control step's disturbance, or ``reward``); ``none`` or empty: every dimension (the paper).
     """
     import envs.worm as worm
 
-    layout = worm.observation_layout(task)
-    y_dim = max(sl.stop for sl in layout.values()) + 1  # the observation, then the reward
-    layout["reward"] = slice(y_dim - 1, y_dim)
+    layout = worm.output_layout(task)
+    y_dim = layout["reward"].stop
     names = [n.strip() for n in text.split(",") if n.strip()]
     if [n.lower() for n in names] in ([], ["none"]):
         return ()
@@ -273,8 +271,9 @@ def gap_exclude_indices(task: str, text: str) -> tuple:
 def task_overrides(task: str, overrides: dict) -> dict:
     """The ``--set`` overrides as LiRAConfig fields for ``task`` (part names of gap_exclude → indices)."""
     out = dict(overrides)
-    if "gap_exclude" in out:
-        out["gap_exclude"] = gap_exclude_indices(task, str(out["gap_exclude"]))
+    if "gap_exclude" in out:  # the part names (the same on every task), or None for "none"
+        v = out["gap_exclude"]
+        out["gap_exclude"] = gap_exclude_indices(task, "" if v is None else str(v))
     return out
 
 

@@ -61,7 +61,7 @@ def decompose(run_out: str, rows: int):
         like = g.trainer.init(g.init_keys, g.hypers)
         agents, buffers, _, _ = ckpt.restore(latest, like.agents, like.buffers)
         ckpt.close()
-        layout = worm.observation_layout(g.task)
+        layout = worm.output_layout(g.task)
         model = g.agent.learner.model
         fn = jax.jit(lambda p, b: per_dim_gap(model, p, b))
         for i, lab in enumerate(g.labels):
@@ -74,8 +74,7 @@ def decompose(run_out: str, rows: int):
             per_sample = np.asarray(fn(params, batch))  # [n, D]
             totals = per_sample.sum(axis=1)
             gap = per_sample.mean(axis=0)  # [D]
-            parts = {name: float(gap[sl].sum()) for name, sl in layout.items()}
-            parts["reward"] = float(gap[model.obs_dim:].sum())
+            parts = {name: float(gap[sl].sum()) for name, sl in layout.items()}  # ... and "reward"
             parts["total"] = float(gap.sum())
             parts["total_without_prev_disturbance"] = parts["total"] - parts["prev_disturbance"]
             # the slack's ε-insensitive loss tracks a median of the per-sample gap, λ's update its mean
