@@ -70,7 +70,9 @@ class DeviceError(ValueError):
 
 
 def parse_args(argv=None):
+    from lira_jax.kernels import ROLLOUTS
     from lira_jax.lira import CONDITIONS
+    from lira_jax.train import HOST_WAITS
 
     p = argparse.ArgumentParser(
         prog="python -m lira_jax.sweep",
@@ -91,7 +93,7 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=None,
                    help="worker threads of the native-MuJoCo physics (default: a quarter of the CPU count, 1 to 4); "
                         "does not change any result")
-    p.add_argument("--host-wait", default="block", choices=("block", "spin", "auto"),
+    p.add_argument("--host-wait", default="block", choices=HOST_WAITS,
                    help="how the native-MuJoCo driver waits for each action: 'block' (sleep in device_get), "
                         "'spin' (poll, so the physics starts sooner), 'auto' (spin on accelerators); does not "
                         "change any result")
@@ -108,7 +110,7 @@ def parse_args(argv=None):
                    help="jax_default_matmul_precision (default highest: full float32, also on GPUs); "
                         "BF16_BF16_F32_X6 (any platform) and TF32_TF32_F32_X3 (GPU only) are dot algorithms that "
                         "reach float32 accuracy on GPU tensor cores; default/high allow TF32 on GPUs")
-    p.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"],
+    p.add_argument("--rollout", default="xla", choices=ROLLOUTS,
                    help="the planner's model rollout: 'xla' (default), 'pallas' (one fused GPU kernel per planner "
                         "iteration, lira_jax.kernels; experimental, GPU only), 'pallas-interpret' (that kernel "
                         "through the Pallas interpreter: slow, for checks on a CPU)")
