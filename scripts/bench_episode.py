@@ -20,6 +20,7 @@ import time
 from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from lira_jax.kernels import ROLLOUTS  # noqa: E402
 from lira_jax.sweep import MATMUL_PRECISIONS  # noqa: E402
 
 
@@ -87,7 +88,7 @@ def main():
     ap.add_argument("--task", default="tail3")
     ap.add_argument("--threads", type=int, default=None, help="native physics worker threads (host driver)")
     ap.add_argument("--precision", default="highest", choices=MATMUL_PRECISIONS)
-    ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"])
+    ap.add_argument("--rollout", default="xla", choices=ROLLOUTS)
     ap.add_argument("--wait", nargs="+", default=["block"], choices=["block", "spin"],
                     help="host driver: how the loop waits for each action (TrainConfig.host_wait); several compare")
     ap.add_argument("--out", default=None)

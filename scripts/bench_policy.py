@@ -20,6 +20,7 @@ import time
 from _results import write_results
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from lira_jax.kernels import ROLLOUTS  # noqa: E402
 
 
 def build(agents: int, unroll: bool, candidates: int, rollout: str = "xla"):
@@ -110,7 +111,7 @@ def main():
     ap.add_argument("--loops", default="both", choices=["both", "looped", "unrolled"])
     ap.add_argument("--cases", default="act,plan,disturb")
     ap.add_argument("--save-actions", default=None, help="write the executed actions (npz) to compare precisions")
-    ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"],
+    ap.add_argument("--rollout", default="xla", choices=ROLLOUTS,
                     help="the planner's model rollout (agent.make(rollout=...)); 'plan' always uses xla")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()

@@ -31,6 +31,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from lira_jax.kernels import ROLLOUTS  # noqa: E402
 
 
 def device_kernels(trace: dict):
@@ -81,7 +82,7 @@ def main():
     ap.add_argument("--looped", action="store_true", help="the planner's loops as XLA loops (default unrolled)")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--label", default="default")
-    ap.add_argument("--rollout", default="xla", choices=["xla", "pallas", "pallas-interpret"])
+    ap.add_argument("--rollout", default="xla", choices=ROLLOUTS)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.agents < 1 or args.calls < 1 or args.candidates < 4:
