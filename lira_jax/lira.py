@@ -298,6 +298,7 @@ class Learner(NamedTuple):
     disturb: Callable  # (params, hyper, s, key) -> d
     lambda_value: Callable  # (params, hyper, s) -> λ (scalar or per state)
     gamma_value: Callable  # (params, hyper) -> γ
+    constraint_terms: Callable  # (params, hyper, batch) -> per-sample gap, Δ, δ, |δ| ≤ ε
 
 
 def _masked_mean(x, mask):
@@ -363,6 +364,30 @@ def learner(config: LiRAConfig) -> Learner:
         d_prior = adv_lib.prior_sample(k_prior, d_flow.shape, hyper.sigma0, hyper.d_max)
         return jnp.where(hyper.learn_adversary > 0, d_flow, d_prior)
 
+    def _terms(params, hyper, s, y, loc, scale, raw_rnf, lp_a, lp_m):
+        """(gap, Δ, δ) per sample from the models' outputs: the gap stopped, Δ with its graph to η."""
+        gap = constraints.light_robust_gap(lp_a, lp_m)
+        if config.gap_exclude:  # an experiment (docs/deviations.md): the gap without these dimensions of y
+            ex = np.asarray(config.gap_exclude)
+            gap = gap - jnp.sum(gap_per_dim(model, y[..., ex], loc[..., ex], scale[..., ex], raw_rnf[..., ex, :]),
+                                axis=-1)
+        gap = sg(gap)
+        delta = constraints.slack(slack_net.apply(params["slack"], norm(s))[..., 0], hyper.slack_max)
+        return gap, delta, constraints.light_robust_residual(gap, hyper.rho, delta)
+
+    def constraint_terms(params, hyper: LiRAHyper, batch: Batch):
+        """Per-sample light-robust terms of eq:light_robust at the stored disturbances: ``{"gap", "slack",
+        "residual", "in_band"}`` (the gap as λ sees it, i.e. without ``config.gap_exclude``; Δ(s; η);
+        δ = gap − ρ + Δ; |δ| ≤ ε, the rows where eq:slack's loss shrinks Δ). The values the loss uses."""
+        y = jnp.concatenate([batch.s_next, batch.r], axis=-1)
+        loc, scale = model.apply(params["model"], batch.s, batch.a, method=WorldModel.marginal)
+        raw_rnf = model.apply(params["model"], batch.d, method=WorldModel.rnf_params)
+        lp_a = log_prob_aware(model, y, loc, scale, raw_rnf)
+        gap, delta, residual = _terms(params, hyper, batch.s, y, loc, scale, raw_rnf, lp_a,
+                                      log_prob_marginal(y, loc, scale))
+        return {"gap": gap, "slack": delta, "residual": residual,
+                "in_band": jnp.abs(residual) <= hyper.epsilon}
+
     def loss(params, hyper: LiRAHyper, batch: Batch, step=0):
         """The total loss of Alg. 1 and its metrics; ``step`` (the train step) only places the base points of
         ``kl_samples="fresh"``."""
@@ -417,14 +442,7 @@ def learner(config: LiRAConfig) -> Learner:
         loss_adv = hyper.learn_adversary * (loss_phi + loss_score)
 
         # λ and the slack (eq:light_robust, eq:slack, Alg. 1)
-        gap = constraints.light_robust_gap(lp_a, lp_m)
-        if config.gap_exclude:  # an experiment (docs/deviations.md): the gap without these dimensions of y
-            ex = np.asarray(config.gap_exclude)
-            gap = gap - jnp.sum(gap_per_dim(model, y[..., ex], loc[..., ex], scale[..., ex], raw_rnf[..., ex, :]),
-                                axis=-1)
-        gap = sg(gap)
-        delta = constraints.slack(slack_net.apply(params["slack"], norm(batch.s))[..., 0], hyper.slack_max)
-        residual = constraints.light_robust_residual(gap, hyper.rho, delta)
+        gap, delta, residual = _terms(params, hyper, batch.s, y, loc, scale, raw_rnf, lp_a, lp_m)
         loss_lambda = hyper.learn_lambda * constraints.lambda_loss(lam_n, residual, mask)
         loss_eta = hyper.learn_lambda * constraints.slack_loss(gap, hyper.rho, delta, lam_n,
                                                                hyper.epsilon, mask)
@@ -459,7 +477,8 @@ def learner(config: LiRAConfig) -> Learner:
         return new_state, metrics
 
     return Learner(config=config, model=model, adversary=adversary, init=init, train_step=train_step,
-                   loss=loss, disturb=disturb, lambda_value=lambda_value, gamma_value=gamma_value)
+                   loss=loss, disturb=disturb, lambda_value=lambda_value, gamma_value=gamma_value,
+                   constraint_terms=constraint_terms)
 
 
 def _is_output_bias(path) -> bool:

@@ -45,6 +45,7 @@ def decompose(run_out: str, rows: int):
 
     import envs.worm as worm
     from lira_jax import buffer as buffer_lib
+    from lira_jax import lira
     from lira_jax import sweep
     from lira_jax.checkpoint import RunCheckpointer
 
@@ -64,6 +65,7 @@ def decompose(run_out: str, rows: int):
         layout = worm.output_layout(g.task)
         model = g.agent.learner.model
         fn = jax.jit(lambda p, b: per_dim_gap(model, p, b))
+        terms_fn = jax.jit(g.agent.learner.constraint_terms)
         for i, lab in enumerate(g.labels):
             size, pos = int(buffers.size[i]), int(buffers.pos[i])
             cap = buffer_lib.stacked_capacity(buffers)
@@ -87,6 +89,19 @@ def decompose(run_out: str, rows: int):
             parts["gap_far_share"] = float(totals[far].sum() / totals.sum()) if totals.sum() != 0 else float("nan")
             parts["gap_near_mean"] = float(totals[~far].mean()) if (~far).any() else float("nan")
             parts["gap_far_mean"] = float(totals[far].mean()) if far.any() else float("nan")
+            # the constraint as λ and the slack see it (without any gap_exclude dimensions): eq:slack's loss
+            # shrinks Δ (weight λ) on the rows with |δ| ≤ ε and pulls δ to 0 on the others, so with few rows in
+            # the band Δ settles near the median of ρ − gap and nothing holds the gap at ρ itself
+            lira_params = jax.tree.map(lambda x: x[i], agents.lira.params)
+            hyper = jax.tree.map(lambda x: x[i], g.hypers)
+            rows_batch = lira.Batch(batch.s, batch.a, batch.s_next, batch.r, batch.d, np.ones(n, bool))
+            t = {k: np.asarray(v) for k, v in terms_fn(lira_params, hyper, rows_batch).items()}
+            parts["constraint_gap"] = float(t["gap"].mean())
+            parts["slack"] = float(t["slack"].mean())
+            parts["residual"] = float(t["residual"].mean())
+            parts["residual_median"] = float(np.median(t["residual"]))
+            parts["residual_iqr"] = float(np.subtract(*np.percentile(t["residual"], [75, 25])))
+            parts["in_band_share"] = float(t["in_band"].mean())
             out.append({**lab, "episode": latest, "rows": n, "dscale": float(d.std(axis=0).mean()),
                         "prev_disturbance_per_dim": gap[layout["prev_disturbance"]].tolist(), **parts})
     return out
@@ -111,13 +126,17 @@ def main():
     out = args.out or f"results/gap_decomposition_{name}.json"
     parts = ["joint_angle", "joint_velocity", "prev_action", "prev_disturbance", "root_height", "root_pitch",
              "root_vx", "root_vz", "root_pitch_velocity", "reward", "total", "total_without_prev_disturbance",
-             "total_median", "rows_far_share", "gap_far_share", "gap_near_mean", "gap_far_mean"]
+             "total_median", "rows_far_share", "gap_far_share", "gap_near_mean", "gap_far_mean", "constraint_gap",
+             "slack", "residual", "residual_median", "residual_iqr", "in_band_share"]
     md = [f"# Light-robust gap by output dimension ({args.run_out}, episode {rows[0]['episode']})", "",
           f"Mean over each agent's last {rows[0]['rows']} stored transitions of ln p(s', r | s, a; d) − "
           "ln p(s', r | s, a), summed within each part of y = [s', r]; mean over seeds (nats). "
           "`total_median`: the median over the transitions of the per-sample total. `rows_far_share`: the share of "
           "the rows whose largest |d_j| exceeds a quarter of the box bound d_max; `gap_far_share`: their share of "
           "the summed gap; `gap_near_mean` / `gap_far_mean`: the mean per-sample gap of the other rows / of them. "
+          "`constraint_gap`, `slack`, `residual`: the gap as λ sees it (without `gap_exclude`), Δ(s) and "
+          "δ = gap − ρ + Δ (means); `residual_median`, `residual_iqr`: δ's median and interquartile range; "
+          "`in_band_share`: the share of rows with |δ| ≤ ε, where eq:slack's loss shrinks Δ. "
           "`python scripts/gap_decomposition.py` regenerates it.", "",
           "| condition | seeds | d scale | " + " | ".join(parts) + " |", "|---" * (len(parts) + 3) + "|"]
     for cond in dict.fromkeys(r["condition"] for r in rows):

@@ -235,6 +235,16 @@ def test_base_points_cover_the_box_and_move_between_steps():
     assert A.base_points((4, 32, 3), 0, 1.0).shape == (4, 32, 3)
 
 
+def _moved_params(L, h, scale=0.3):
+    """Initial parameters with the world model moved away from its initialization (every dimension of y then
+    carries some gap)."""
+    st = L.init(jax.random.key(0), h)
+    leaves, tdef = jax.tree.flatten(st.params["model"])
+    keys = jax.random.split(jax.random.key(5), len(leaves))
+    model = tdef.unflatten([x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    return {**st.params, "model": model}
+
+
 def test_gap_exclude_leaves_exactly_those_dimensions_out_of_the_gap():
     """gap_exclude (an experiment): the logged gap, and so the residual that λ and the slack see, is the sum of
     the per-dimension gaps of the other dimensions of y = [s', r]; the models' losses keep every dimension."""
@@ -246,12 +256,8 @@ def test_gap_exclude_leaves_exactly_those_dimensions_out_of_the_gap():
     assert ex_cfg.structure() != full_cfg.structure()
     L_full, L_ex = lira.learner(full_cfg), lira.learner(ex_cfg)
     h = full_cfg.hyper()
-    st = L_full.init(jax.random.key(0), h)
-    # move the flow away from its initialization, so that every dimension carries some gap
-    leaves, tdef = jax.tree.flatten(st.params["model"])
-    keys = jax.random.split(jax.random.key(5), len(leaves))
-    model = tdef.unflatten([x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
-    params = {**st.params, "model": model}
+    params = _moved_params(L_full, h)
+    model = params["model"]
     b = _batch(jax.random.key(1), n=64)
     _, m_full = L_full.loss(params, h, b)
     _, m_ex = L_ex.loss(params, h, b)
@@ -265,6 +271,30 @@ def test_gap_exclude_leaves_exactly_those_dimensions_out_of_the_gap():
     np.testing.assert_allclose(float(m_full["residual"] - m_ex["residual"]), left_out, rtol=1e-4, atol=1e-5)
     for k in ("l_m", "l_a", "kl"):
         np.testing.assert_allclose(float(m_ex[k]), float(m_full[k]), rtol=1e-6)
+
+
+@pytest.mark.parametrize("gap_exclude", [(), (0, 3)])
+def test_constraint_terms_are_the_per_sample_values_the_loss_uses(gap_exclude):
+    """Learner.constraint_terms (for diagnostics) gives per sample the gap, slack and residual whose means the
+    loss logs, and |δ| ≤ ε marks the rows where eq:slack's loss is λΔ (elsewhere |δ|)."""
+    cfg = lira.preset("proposal", obs_dim=OBS, action_dim=ACT, disturbance_dim=DIST, gap_exclude=gap_exclude,
+                      epsilon=0.5)
+    L = lira.learner(cfg)
+    h = cfg.hyper()
+    params = _moved_params(L, h)
+    b = _batch(jax.random.key(2), n=64)
+    _, m = L.loss(params, h, b)
+    t = L.constraint_terms(params, h, b)
+    for k in ("gap", "slack", "residual"):
+        assert t[k].shape == (64,)
+        np.testing.assert_allclose(float(jnp.mean(t[k])), float(m[k]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(t["residual"]), np.asarray(t["gap"] - h.rho + t["slack"]), atol=1e-5)
+    band = np.asarray(t["in_band"])
+    assert 0 < band.sum() < band.size  # both branches occur with this ε, so the check below means something
+    lam = float(L.lambda_value(params, h, b.s))
+    expected = np.where(band, lam * np.asarray(t["slack"]), np.abs(np.asarray(t["residual"]))).mean()
+    got = constraints.slack_loss(t["gap"], h.rho, t["slack"], lam, h.epsilon, b.mask)
+    np.testing.assert_allclose(float(got), expected, rtol=1e-5)
 
 
 def test_fresh_kl_samples_estimate_the_current_adversarys_kl():
