@@ -11,6 +11,7 @@ with the list of differing fields.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -34,12 +35,38 @@ def fingerprint(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _diff(a: dict, b: dict, prefix="") -> list[str]:
+def _json(x):
+    return json.loads(json.dumps(x, default=str))
+
+
+def field_defaults(cls) -> dict:
+    """``{field: default}`` of the dataclass ``cls``'s fields that have a default (JSON-normalized): the value a
+    run written before a field existed behaved as, by the convention that a new option defaults to the old
+    behaviour."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return _json(out)
+
+
+_MISSING = "<missing>"
+
+
+def _diff(a: dict, b: dict, prefix="", defaults=None) -> list[str]:
+    """The differing fields of the saved config ``a`` and the current ``b``. A field missing from ``a`` (added to
+    the code after the checkpoint was written) whose current value is its default in ``defaults`` (a dict of the
+    same nesting) is no difference."""
     out = []
+    defaults = defaults if isinstance(defaults, dict) else {}
     for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k, "<missing>"), b.get(k, "<missing>")
+        va, vb = a.get(k, _MISSING), b.get(k, _MISSING)
         if isinstance(va, dict) and isinstance(vb, dict):
-            out += _diff(va, vb, f"{prefix}{k}.")
+            out += _diff(va, vb, f"{prefix}{k}.", defaults.get(k))
+        elif va == _MISSING and k in defaults and not isinstance(defaults[k], dict) and vb == defaults[k]:
+            continue
         elif va != vb:
             out.append(f"{prefix}{k}: checkpoint {va!r} vs now {vb!r}")
     return out
@@ -97,8 +124,11 @@ def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
 class RunCheckpointer:
     """Save / restore the state of one training group in ``directory`` (orbax CheckpointManager)."""
 
-    def __init__(self, directory: str, config: dict, keep: int = 2, async_save: bool = True):
-        """``async_save``: ``save`` returns once the state is copied to host memory and orbax writes it in a
+    def __init__(self, directory: str, config: dict, keep: int = 2, async_save: bool = True,
+                 defaults: Optional[dict] = None):
+        """``defaults`` (same nesting as ``config``, e.g. from :func:`field_defaults`): a checkpoint whose config
+        lacks a field that ``config`` has at its default value still resumes (it was written before the field
+        existed). ``async_save``: ``save`` returns once the state is copied to host memory and orbax writes it in a
         background thread (a 0.4 GB checkpoint costs ≈ 2 s to write: 40 of them were ≈ 80 s of the Tail3
         paper run). Orbax commits a checkpoint atomically when its write has finished, so a run killed
         mid-write resumes from the one before. ``wait`` (and ``close``) blocks until the write is done."""
@@ -107,6 +137,7 @@ class RunCheckpointer:
         self.directory = directory
         self.config = config
         self.fingerprint = fingerprint(config)
+        self.defaults = _json(defaults or {})
         self._mgr = ocp.CheckpointManager(
             directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
@@ -120,7 +151,10 @@ class RunCheckpointer:
         """The saved metadata of ``episode``; ConfigMismatchError if its config differs from ours."""
         meta = self._mgr.restore(episode, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         if meta.get("fingerprint") != self.fingerprint:
-            diffs = _diff(meta.get("config", {}), json.loads(json.dumps(self.config, default=str)))
+            saved, now = meta.get("config", {}), _json(self.config)
+            diffs = _diff(saved, now, defaults=self.defaults)
+            if not diffs and _diff(saved, now):  # only fields added since, at their defaults
+                return meta
             raise ConfigMismatchError(
                 f"checkpoint in {self.directory} (episode {episode}) was written by a different "
                 f"configuration; refusing to resume. Differences: " + ("; ".join(diffs) or "unknown")

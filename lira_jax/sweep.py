@@ -364,6 +364,7 @@ class GroupSetup(NamedTuple):
     run_keys: Any
     eval_keys: Any
     fingerprint: dict
+    fingerprint_defaults: dict
     mesh: Any
 
 
@@ -379,6 +380,7 @@ def group_setups(resolved: dict, tasks=None):
     import envs.worm as worm
     from lira_jax import agent as agent_lib
     from lira_jax import lira, mpc, train
+    from lira_jax.checkpoint import field_defaults
 
     s = settings_of(resolved)
     train_b, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
@@ -427,11 +429,15 @@ def group_setups(resolved: dict, tasks=None):
                   "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
                             if k not in ("episodes", "checkpoint_every", "buffer_capacity", "host_wait")},
                   "env": dataclasses.asdict(env.config), "seed": resolved["seed"], "rollout": rollout}
+            # a checkpoint from before a field existed resumes while that field is at its default
+            fp_defaults = {"lira": {c: field_defaults(type(cfg)) for c, cfg in members},
+                           "mpc": field_defaults(type(mpc_cfg)), "train": field_defaults(type(tcfg)),
+                           "env": field_defaults(type(env.config))}
             yield GroupSetup(task=task, name=gname, dir=os.path.join(resolved["out"], task, gname), agent=agent,
                              trainer=trainer, env=env, env_eval=env_eval,
                              eval_collect="host" if eval_b == "mujoco" else "jit", labels=labels,
                              hypers=lira.stack_hypers(hypers), init_keys=init_keys, run_keys=run_keys,
-                             eval_keys=eval_keys, fingerprint=fp, mesh=mesh)
+                             eval_keys=eval_keys, fingerprint=fp, fingerprint_defaults=fp_defaults, mesh=mesh)
 
 
 def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True,
@@ -472,6 +478,7 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
         state, history = train.run_group(
             g.trainer, labels=g.labels, hypers=g.hypers,
             init_keys=g.init_keys, run_keys=g.run_keys, run_dir=gdir, config=g.fingerprint,
+            config_defaults=g.fingerprint_defaults,
             resume=resume, progress=progress, desc=f"{g.task}/{g.name} ({len(g.labels)} agents)",
             deadline=deadline, tensorboard=resolved.get("tensorboard", False))
     finally:  # one line per invocation: the wall time of a run resumed across jobs adds up

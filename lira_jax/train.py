@@ -500,7 +500,8 @@ class TimeLimitReached(Exception):
 
 
 def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, run_keys, run_dir: str,
-              config: dict, resume: bool = False, progress: bool = True, desc: str = "train",
+              config: dict, config_defaults: Optional[dict] = None, resume: bool = False,
+              progress: bool = True, desc: str = "train",
               deadline: Optional[float] = None, tensorboard: bool = False):
     """Train one group for ``trainer.config.episodes`` episodes, writing ``run_dir/metrics.jsonl`` (one line
     per agent and episode) and orbax checkpoints in ``run_dir/checkpoints``; resume from the latest one.
@@ -509,14 +510,16 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
     agent i's random numbers of episode ``ep`` (environment, planner, exploration, adversary, replay order)
     derive from ``fold_in(run_keys[i], ep)`` alone, so an agent's run does not depend on the other agents of
     its group (the sweep derives them from each agent's label: ``lira_jax.sweep.agent_keys``). Returns ``(state, history)``. A resumed run produces the same numbers
-    as an uninterrupted one: the checkpoint holds the whole state.
+    as an uninterrupted one: the checkpoint holds the whole state. ``config`` is the run's fingerprint (a
+    checkpoint written by another config is refused), ``config_defaults`` the defaults of its fields
+    (``RunCheckpointer``: a checkpoint from before a field existed resumes while the field is at its default).
     """
     from lira_jax.checkpoint import RunCheckpointer
 
     cfg = trainer.config
     os.makedirs(run_dir, exist_ok=True)
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
-    ckpt = RunCheckpointer(os.path.join(run_dir, "checkpoints"), config)
+    ckpt = RunCheckpointer(os.path.join(run_dir, "checkpoints"), config, defaults=config_defaults)
     state = trainer.init(init_keys, hypers)
     history: list[dict] = []
     start = 0

@@ -54,7 +54,7 @@ def decompose(run_out: str, rows: int):
     jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
     out = []
     for g in sweep.group_setups(resolved):
-        ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint)
+        ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint, defaults=g.fingerprint_defaults)
         latest = ckpt.latest_episode()
         if latest is None:
             print(f"{g.dir}: no checkpoint, skipped", file=sys.stderr)

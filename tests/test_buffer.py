@@ -112,3 +112,35 @@ def test_checkpoint_written_before_the_ring_capacity_fix_restores_exactly():
     larger = _untrim_buffers(saved, jax.vmap(lambda _: B.init(8, example))(jnp.arange(3)))
     np.testing.assert_array_equal(larger.pos, [5, 5, 5])
     np.testing.assert_array_equal(larger.data["id"][:, :5], np.tile(np.arange(2, 7), (3, 1)))
+
+
+def test_checkpoint_from_before_a_new_field_resumes_only_at_that_fields_default(tmp_path):
+    """A config field added to the code after a checkpoint was written (so the checkpoint's config lacks it)
+    is no difference while its value is its default; at another value, without the defaults, or for a field
+    the code no longer has, resuming is refused and the field is named."""
+    import dataclasses
+
+    from lira_jax.checkpoint import ConfigMismatchError, RunCheckpointer, field_defaults
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        rho: float = 1.5
+        gap_exclude: tuple = ()
+        tags: tuple = dataclasses.field(default_factory=tuple)
+
+    assert field_defaults(Cfg) == {"rho": 1.5, "gap_exclude": [], "tags": []}
+    old = {"lira": {"rho": 1.5}, "seed": 0}  # written before gap_exclude and tags existed
+    ck = RunCheckpointer(tmp_path / "ck", old, async_save=False)
+    ck.save(1, {"w": jnp.zeros(2)}, B.init(2, {"x": jnp.zeros(1)}), jax.random.key(0), [])
+    ck.close()
+    defaults = {"lira": field_defaults(Cfg)}
+    now = {"lira": dataclasses.asdict(Cfg()), "seed": 0}
+    assert RunCheckpointer(tmp_path / "ck", now, defaults=defaults).check_config(1)["fingerprint"]
+    for config, kw, field in ((now, {}, "gap_exclude"),  # no defaults given: a plain difference
+                              ({"lira": dataclasses.asdict(Cfg(gap_exclude=(3,))), "seed": 0},
+                               {"defaults": defaults}, "gap_exclude"),
+                              ({"lira": {**dataclasses.asdict(Cfg()), "rho": 2.0}, "seed": 0},
+                               {"defaults": defaults}, "rho"),
+                              ({"lira": dataclasses.asdict(Cfg())}, {"defaults": defaults}, "seed")):
+        with pytest.raises(ConfigMismatchError, match=field):
+            RunCheckpointer(tmp_path / "ck", config, **kw).check_config(1)
