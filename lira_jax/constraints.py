@@ -101,6 +101,11 @@ def lambda_loss(lam, residual, mask=None):
     return -_masked_mean(lam * sg(residual), mask)
 
 
+def in_band(residual, epsilon):
+    """|δ| ≤ ε: the rows where eq:slack's loss is λΔ (shrink the slack) instead of |δ|."""
+    return jnp.abs(residual) <= epsilon
+
+
 def slack_loss(gap, rho, delta, lam, epsilon, mask=None):
     """L^η = (1/N) Σ_i ℓ^Δ_i with the ε-insensitive loss of eq:slack; gradient only into Δ (i.e. η).
 
@@ -108,7 +113,7 @@ def slack_loss(gap, rho, delta, lam, epsilon, mask=None):
         = |δ|          otherwise    (outside: make the equality δ = 0 hold through Δ)
     """
     residual = light_robust_residual(sg(gap), rho, delta)
-    inside = jnp.abs(sg(residual)) <= epsilon
+    inside = in_band(sg(residual), epsilon)
     lam = jnp.broadcast_to(sg(lam), residual.shape)
     per_sample = jnp.where(inside, lam * delta, jnp.abs(residual))
     return _masked_mean(per_sample, mask)

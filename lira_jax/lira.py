@@ -386,7 +386,7 @@ def learner(config: LiRAConfig) -> Learner:
         gap, delta, residual = _terms(params, hyper, batch.s, y, loc, scale, raw_rnf, lp_a,
                                       log_prob_marginal(y, loc, scale))
         return {"gap": gap, "slack": delta, "residual": residual,
-                "in_band": jnp.abs(residual) <= hyper.epsilon}
+                "in_band": constraints.in_band(residual, hyper.epsilon)}
 
     def loss(params, hyper: LiRAHyper, batch: Batch, step=0):
         """The total loss of Alg. 1 and its metrics; ``step`` (the train step) only places the base points of
