@@ -72,8 +72,8 @@ def decompose(run_out: str, rows: int):
             n = min(rows, size)
             idx = (pos - n + np.arange(n)) % cap  # the most recent n rows
             batch = jax.tree.map(lambda x: x[i][idx], buffers.data)
-            params = jax.tree.map(lambda x: x[i], agents.lira.params["model"])
-            per_sample = np.asarray(fn(params, batch))  # [n, D]
+            lira_params = jax.tree.map(lambda x: x[i], agents.lira.params)  # agent i's
+            per_sample = np.asarray(fn(lira_params["model"], batch))  # [n, D]
             totals = per_sample.sum(axis=1)
             gap = per_sample.mean(axis=0)  # [D]
             parts = {name: float(gap[sl].sum()) for name, sl in layout.items()}  # ... and "reward"
@@ -92,7 +92,6 @@ def decompose(run_out: str, rows: int):
             # the constraint as λ and the slack see it (without any gap_exclude dimensions): eq:slack's loss
             # shrinks Δ (weight λ) on the rows with |δ| ≤ ε and pulls δ to 0 on the others, so with few rows in
             # the band Δ settles near the median of ρ − gap and nothing holds the gap at ρ itself
-            lira_params = jax.tree.map(lambda x: x[i], agents.lira.params)
             hyper = jax.tree.map(lambda x: x[i], g.hypers)
             rows_batch = lira.Batch(batch.s, batch.a, batch.s_next, batch.r, batch.d, np.ones(n, bool))
             t = {k: np.asarray(v) for k, v in terms_fn(lira_params, hyper, rows_batch).items()}
