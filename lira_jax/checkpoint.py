@@ -52,6 +52,26 @@ def field_defaults(cls) -> dict:
     return _json(out)
 
 
+def config_record(parts: dict, exclude: Optional[dict] = None) -> tuple[dict, dict]:
+    """The configuration a checkpoint's fingerprint covers and its defaults (for ``RunCheckpointer(defaults=)``),
+    both built from ``parts`` so that the two cannot drift apart. ``parts``: ``{name: value}`` where a value is a
+    dataclass instance (recorded with ``dataclasses.asdict``; its defaults from :func:`field_defaults`), a dict
+    of such values (recursed into) or any other JSON-able value (recorded as is, no default). ``exclude``:
+    ``{name: field names}`` of a dataclass part left out of both (settings that may change on resume)."""
+    exclude = exclude or {}
+    config, defaults = {}, {}
+    for name, value in parts.items():
+        drop = set(exclude.get(name, ()))
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            config[name] = {k: v for k, v in dataclasses.asdict(value).items() if k not in drop}
+            defaults[name] = {k: v for k, v in field_defaults(type(value)).items() if k not in drop}
+        elif isinstance(value, dict) and any(dataclasses.is_dataclass(v) for v in value.values()):
+            config[name], defaults[name] = config_record(value)
+        else:
+            config[name] = value
+    return config, _json(defaults)
+
+
 _MISSING = "<missing>"
 
 

@@ -380,7 +380,7 @@ def group_setups(resolved: dict, tasks=None):
     import envs.worm as worm
     from lira_jax import agent as agent_lib
     from lira_jax import lira, mpc, train
-    from lira_jax.checkpoint import field_defaults
+    from lira_jax.checkpoint import config_record
 
     s = settings_of(resolved)
     train_b, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
@@ -421,18 +421,13 @@ def group_setups(resolved: dict, tasks=None):
                                   f"({', '.join(d.device_kind for d in local)})")
             mesh = train.agent_mesh(len(labels), local[:want]) if want > 1 else None
             trainer = train.make_trainer(agent, env, tcfg, mesh=mesh)
-            fp = {"task": task, "group": gname, "labels": labels,
-                  "lira": {c: dataclasses.asdict(cfg) for c, cfg in members},
-                  "mpc": dataclasses.asdict(mpc_cfg),
-                  # the episode count (and with it the buffer size of the smaller presets) and the
-                  # checkpoint interval may change on --resume: a run can be extended
-                  "train": {k: v for k, v in dataclasses.asdict(tcfg).items()
-                            if k not in ("episodes", "checkpoint_every", "buffer_capacity", "host_wait")},
-                  "env": dataclasses.asdict(env.config), "seed": resolved["seed"], "rollout": rollout}
-            # a checkpoint from before a field existed resumes while that field is at its default
-            fp_defaults = {"lira": {c: field_defaults(type(cfg)) for c, cfg in members},
-                           "mpc": field_defaults(type(mpc_cfg)), "train": field_defaults(type(tcfg)),
-                           "env": field_defaults(type(env.config))}
+            # the episode count (and with it the buffer size of the smaller presets) and the checkpoint
+            # interval may change on --resume: a run can be extended. A checkpoint from before a field existed
+            # resumes while that field is at its default.
+            fp, fp_defaults = config_record(
+                {"task": task, "group": gname, "labels": labels, "lira": dict(members), "mpc": mpc_cfg,
+                 "train": tcfg, "env": env.config, "seed": resolved["seed"], "rollout": rollout},
+                exclude={"train": ("episodes", "checkpoint_every", "buffer_capacity", "host_wait")})
             yield GroupSetup(task=task, name=gname, dir=os.path.join(resolved["out"], task, gname), agent=agent,
                              trainer=trainer, env=env, env_eval=env_eval,
                              eval_collect="host" if eval_b == "mujoco" else "jit", labels=labels,

@@ -144,3 +144,54 @@ def test_checkpoint_from_before_a_new_field_resumes_only_at_that_fields_default(
                               ({"lira": dataclasses.asdict(Cfg())}, {"defaults": defaults}, "seed")):
         with pytest.raises(ConfigMismatchError, match=field):
             RunCheckpointer(tmp_path / "ck", config, **kw).check_config(1)
+
+
+def test_config_record_builds_the_config_and_its_defaults_from_one_description():
+    """config_record: dataclass parts give asdict and field_defaults, nested dicts of them recurse, plain values
+    have no default, excluded fields are in neither; the sweep's record has the fingerprint the explicit dicts had
+    (so checkpoints written before the helper keep resuming)."""
+    import dataclasses
+
+    from lira_jax.checkpoint import config_record, fingerprint
+    from lira_jax.lira import LiRAConfig
+    from lira_jax.mpc import AccelMPPIConfig
+    from lira_jax.train import TrainConfig
+
+    lcfg = LiRAConfig(obs_dim=3, action_dim=2, disturbance_dim=2, rho=2.0)
+    mcfg, tcfg = AccelMPPIConfig(horizon=5), TrainConfig(episodes=7)
+    drop = ("episodes", "checkpoint_every")
+    config, defaults = config_record({"lira": {"proposal": lcfg}, "mpc": mcfg, "train": tcfg, "seed": 3,
+                                      "labels": ["a", "b"]}, exclude={"train": drop})
+    explicit = {"lira": {"proposal": dataclasses.asdict(lcfg)}, "mpc": dataclasses.asdict(mcfg),
+                "train": {k: v for k, v in dataclasses.asdict(tcfg).items() if k not in drop}, "seed": 3,
+                "labels": ["a", "b"]}
+    assert config == explicit and fingerprint(config) == fingerprint(explicit)
+    assert set(defaults) == {"lira", "mpc", "train"}  # plain values have no default
+    assert defaults["lira"]["proposal"]["rho"] == 1.5 != lcfg.rho and "obs_dim" not in defaults["lira"]["proposal"]
+    assert defaults["mpc"]["horizon"] == AccelMPPIConfig().horizon
+    assert not set(drop) & set(defaults["train"]) and not set(drop) & set(config["train"])
+    assert set(defaults["train"]) == set(config["train"])
+
+
+def test_quadruped_checkpoint_record_tolerates_a_new_host_field_at_its_default(tmp_path):
+    """The quadruped host's checkpoint carries the same upgrade tolerance as the sweep's: a saved config without
+    a host or learner field resumes while that field is at its default, and is refused when it is not."""
+    import dataclasses
+
+    from lira_jax.checkpoint import ConfigMismatchError, RunCheckpointer
+    from lira_jax.quadruped import host as H
+
+    cfg = H.HostConfig()
+    config, defaults = H.checkpoint_record(cfg)
+    assert "episodes" not in config["host"] and "episodes" not in defaults["host"]
+    field = next(f.name for f in dataclasses.fields(H.HostConfig)
+                 if f.name in config["host"] and isinstance(config["host"][f.name], bool))
+    old = {**config, "host": {k: v for k, v in config["host"].items() if k != field},
+           "learner": {k: v for k, v in config["learner"].items() if k != "gap_exclude"}}
+    ck = RunCheckpointer(tmp_path / "ck", old, async_save=False)
+    ck.save(1, {"w": jnp.zeros(2)}, B.init(2, {"x": jnp.zeros(1)}), jax.random.key(0), [])
+    ck.close()
+    assert RunCheckpointer(tmp_path / "ck", config, defaults=defaults).check_config(1)
+    flipped, flipped_defaults = H.checkpoint_record(dataclasses.replace(cfg, **{field: not getattr(cfg, field)}))
+    with pytest.raises(ConfigMismatchError, match=field):
+        RunCheckpointer(tmp_path / "ck", flipped, defaults=flipped_defaults).check_config(1)

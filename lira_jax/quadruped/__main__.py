@@ -169,7 +169,8 @@ def main(argv=None) -> int:
     if latest is not None:
         from lira_jax.checkpoint import ConfigMismatchError, RunCheckpointer
 
-        ck = RunCheckpointer(os.path.join(args.out, "checkpoints"), H.checkpoint_config(cfg))
+        ck_config, ck_defaults = H.checkpoint_record(cfg)
+        ck = RunCheckpointer(os.path.join(args.out, "checkpoints"), ck_config, defaults=ck_defaults)
         try:
             ck.check_config(latest)
         except ConfigMismatchError as err:

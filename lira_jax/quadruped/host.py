@@ -60,7 +60,7 @@ from lira_jax.quadruped import rewards as rewards_lib
 
 __all__ = ["CONDITIONS", "HostConfig", "StepRecord", "EpisodeResult", "Controller", "HostLoop", "RunExistsError",
            "Interrupted", "observation_statistics", "load_obs_statistics", "save_snapshot", "load_snapshot",
-           "checkpoint_config", "light_state"]
+           "checkpoint_config", "checkpoint_record", "light_state"]
 
 #: Conditions the host runs: the paper's real-robot condition and the nominal baseline (adversary = prior).
 CONDITIONS = ("proposal_state", "nominal")
@@ -210,13 +210,20 @@ _NOT_FINGERPRINTED = ("episodes", "checkpoint_every", "snapshot_every", "reset_t
                       "rho")
 
 
+def checkpoint_record(config: HostConfig) -> tuple[dict, dict]:
+    """The JSON-able dict whose fingerprint a checkpoint carries (the host settings that define the run, the
+    learner's and the planner's configurations) and its dataclass defaults: a checkpoint written before a field
+    existed resumes while that field is at its default (``checkpoint.config_record``)."""
+    from lira_jax.checkpoint import config_record
+
+    return config_record({"host": config, "learner": config.learner_config(), "mpc": config.mpc_config(),
+                          "obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "disturbance_dim": DISTURBANCE_DIM,
+                          "max_force_N": MAX_FORCE_N}, exclude={"host": _NOT_FINGERPRINTED})
+
+
 def checkpoint_config(config: HostConfig) -> dict:
-    """The JSON-able dict whose fingerprint a checkpoint carries: the host settings that define the run,
-    the learner's and the planner's configurations."""
-    host = {k: v for k, v in dataclasses.asdict(config).items() if k not in _NOT_FINGERPRINTED}
-    return {"host": host, "learner": dataclasses.asdict(config.learner_config()),
-            "mpc": dataclasses.asdict(config.mpc_config()), "obs_dim": OBS_DIM, "action_dim": ACTION_DIM,
-            "disturbance_dim": DISTURBANCE_DIM, "max_force_N": MAX_FORCE_N}
+    """The configuration part of :func:`checkpoint_record`."""
+    return checkpoint_record(config)[0]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -579,8 +586,8 @@ class HostLoop:
         cfg = self.config
         os.makedirs(out_dir, exist_ok=True)
         metrics_path = os.path.join(out_dir, "metrics.jsonl")
-        ckpt_config = checkpoint_config(cfg)
-        ckpt = RunCheckpointer(os.path.join(out_dir, "checkpoints"), ckpt_config)
+        ckpt_config, ckpt_defaults = checkpoint_record(cfg)
+        ckpt = RunCheckpointer(os.path.join(out_dir, "checkpoints"), ckpt_config, defaults=ckpt_defaults)
         stop = stop if stop is not None else threading.Event()
         restore_signals = self._install_signals(stop) if handle_signals else None
         link = None
