@@ -82,15 +82,17 @@ def minibatch(buffer: Buffer, perm: jax.Array, index, batch_size: int = PAPER_BA
 
 
 def replay(step_fn: Callable, carry, buffer: Buffer, perm: jax.Array, start, num_batches: int,
-           batch_size: int = PAPER_BATCH_SIZE):
+           batch_size: int = PAPER_BATCH_SIZE, unroll: int = 1):
     """Run ``step_fn(carry, rows, mask) -> (carry, out)`` over minibatches start … start+num_batches−1.
 
     ``num_batches`` is static (one compile for every epoch length: the host calls this in chunks);
     minibatches past the end of the epoch come with an all-False mask, and ``step_fn`` must then leave
-    the carry unchanged (``lira.train_step`` does).
+    the carry unchanged (``lira.train_step`` does). ``unroll``: minibatch steps per iteration of the compiled
+    loop (``lax.scan(unroll=...)``); the same steps in the same order (XLA may round the unrolled program
+    differently in the last bit).
     """
     def body(c, i):
         rows, mask = minibatch(buffer, perm, start + i, batch_size)
         return step_fn(c, rows, mask)
 
-    return jax.lax.scan(body, carry, jnp.arange(num_batches))
+    return jax.lax.scan(body, carry, jnp.arange(num_batches), unroll=unroll)

@@ -97,6 +97,10 @@ def parse_args(argv=None):
                    help="how the native-MuJoCo driver waits for each action: 'block' (sleep in device_get), "
                         "'spin' (poll, so the physics starts sooner), 'auto' (spin on accelerators); does not "
                         "change any result")
+    p.add_argument("--replay-unroll", type=int, default=1,
+                   help="minibatch steps per iteration of the replay's compiled loop (lax.scan unroll, default 1): "
+                        "the same steps in the same order, a larger program, equal up to float32 rounding (not bitwise); "
+                        "recorded in the checkpoint fingerprint")
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
@@ -161,7 +165,7 @@ def validate(args) -> None:
     args.overrides = parse_overrides(args.overrides, conds)
     if args.preset not in PRESETS:
         raise UsageError(f"--preset {args.preset!r}: allowed {', '.join(PRESETS)}")
-    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads"):
+    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads", "replay_unroll"):
         v = getattr(args, name)
         if v is not None and v < 1:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
@@ -297,7 +301,7 @@ def resolve(args) -> dict:
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
             "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
             "threads": args.threads, "host_wait": args.host_wait, "eval_reserve": args.eval_reserve, "rollout": args.rollout,
-            "lira_overrides": args.overrides}
+            "replay_unroll": args.replay_unroll, "lira_overrides": args.overrides}
 
 
 def agent_keys(seed: int, labels):
@@ -392,7 +396,8 @@ def group_setups(resolved: dict, tasks=None):
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
                              collect=collect, checkpoint_every=s.checkpoint_every,
-                             host_wait=resolved.get("host_wait", "block"))
+                             host_wait=resolved.get("host_wait", "block"),
+                             replay_unroll=resolved.get("replay_unroll", 1))
     for task in (resolved["tasks"] if tasks is None else tasks):
         def make_env(backend):
             threads = resolved.get("threads")

@@ -58,6 +58,10 @@ class TrainConfig:
     buffer_capacity: int = buffer_lib.PAPER_CAPACITY
     batch_size: int = buffer_lib.PAPER_BATCH_SIZE
     replay_chunk: int = 32
+    # minibatch steps per iteration of the replay's compiled loop (lax.scan unroll): fewer loop iterations,
+    # a larger program; the same steps in the same order, compiled (and so rounded) differently: equal up to
+    # float32 rounding, not bitwise
+    replay_unroll: int = 1
     collect: str = "host"
     explore: bool = True
     checkpoint_every: int = 1
@@ -69,7 +73,7 @@ class TrainConfig:
 
     def __post_init__(self):
         for f in ("episodes", "episode_length", "buffer_capacity", "batch_size", "replay_chunk",
-                  "checkpoint_every"):
+                  "replay_unroll", "checkpoint_every"):
             v = getattr(self, f)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"TrainConfig.{f}: got {v!r}; allowed: an integer >= 1")
@@ -329,7 +333,8 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
 
         zeros = {k: jnp.zeros(()) for k in _metric_keys()}
         (st, sums, count), _ = buffer_lib.replay(step, (lira_state, zeros, jnp.zeros(())), buf, perm,
-                                                 start, num_batches, config.batch_size)
+                                                 start, num_batches, config.batch_size,
+                                                 unroll=min(config.replay_unroll, num_batches))
         return st, sums, count
 
     # Two compiled chunk sizes: full chunks, then small ones for the rest of the epoch (≤ 7 padded steps).

@@ -391,3 +391,39 @@ def test_host_driver_spin_wait_gives_the_same_episode_and_bad_modes_are_refused(
         train.rollout_host(env, step_fn, jnp.int32(0), keys, (2,), 2, wait="sleep")
     with pytest.raises(ValueError, match="host_wait: got 'x'; allowed"):
         train.TrainConfig(host_wait="x")
+
+
+def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tmp_path, cache_dir):
+    """``--replay-unroll`` (lax.scan unroll of the replay) runs the same minibatch steps in the same order:
+    three episodes of collection and replay (chunks of 4 minibatches, not a multiple of 3) give the same
+    parameters and metrics up to float32 rounding (the unrolled program is compiled, and so rounded, differently:
+    last-bit differences on a CPU). So it is recorded in the fingerprint; bad values are refused."""
+    import jax
+
+    from lira_jax import sweep, train
+
+    out = {}
+    for u in (1, 3):
+        resolved = sweep.resolve(sweep.parse_args(SMOKE_ARGS + ["--out", str(tmp_path / f"u{u}"),
+                                                                "--episodes", "3", "--replay-unroll", str(u)]))
+        setup = next(sweep.group_setups(resolved))
+        assert setup.trainer.config.replay_unroll == u
+        state = setup.trainer.init(setup.init_keys, setup.hypers)
+        steps = 0
+        for ep in range(3):  # 16, 32, 48 stored rows: 1, 1, 2 minibatches of 32
+            keys = train._fold_in(setup.run_keys, ep)
+            state, _ = setup.trainer.collect(state, keys)
+            state, metrics = setup.trainer.learn(state, keys)
+            steps += metrics["train_steps"]
+        out[u] = (setup.fingerprint, [np.asarray(x) for x in jax.tree.leaves(state.agents.lira)], metrics)
+    assert out[1][0]["train"]["replay_unroll"] == 1 and out[3][0]["train"]["replay_unroll"] == 3
+    for x, y in zip(out[1][1], out[3][1]):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    for k in out[1][2]:
+        np.testing.assert_allclose(out[1][2][k], out[3][2][k], rtol=1e-5, atol=1e-7)
+    assert np.all(steps == 4) and np.all(out[3][2]["train_steps"] == 2)
+    with pytest.raises(ValueError, match="replay_unroll: got 0; allowed"):
+        train.TrainConfig(replay_unroll=0)
+    with pytest.raises(SystemExit) as e:
+        sweep.parse_args(["--replay-unroll", "0"])
+    assert e.value.code == 2
