@@ -7,11 +7,12 @@
 #   2. a device trace of the pallas step (kernels per call, busy vs span), appended to the xla profile;
 #   3. the policy step with the XLA rollout at the float32-accurate dot algorithms BF16_BF16_F32_X6 and
 #      TF32_TF32_F32_X3 (tensor cores), their actions against float32's;
-#   4. one training episode, 36 agents, xla vs pallas (collection and learning seconds; EPISODES=0 skips it).
-# BRIEF=1 runs steps 1 and 3 only (about 5 minutes less).
+#   4. one replay epoch (Trainer.learn) of 36 agents at lax.scan unroll 1, 4, 8 (scripts/bench_replay.py);
+#   5. one training episode, 36 agents, xla vs pallas (collection and learning seconds; EPISODES=0 skips it).
+# BRIEF=1 runs steps 1, 3 and 4 only (about 5 minutes less).
 # Every step has a timeout (a compile that hangs must not eat the command). Results, with every step's whole log (<step>.log), packed into $OUT/kernel_check.tgz (at most 8 files come back):
 # bench_kernel_gpu.{json,md}, bp_<rollout or precision>.{json,md}, act_<rollout or precision>.npz, profile_policy_gpu.{jsonl,md},
-# bench_episode_<rollout>.{json,md}.
+# bench_replay_gpu.{json,md}, bench_episode_<rollout>.{json,md}.
 set -u
 if [ ! -d /tmp/site/mujoco ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
@@ -20,7 +21,7 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 O=/tmp/kernel_out; rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
 pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/kernel_check.tgz" -C "$O" .; fi; }  # after every step
 nvidia-smi -L
-if [ "${BRIEF:-0}" != 1 ]; then  # BRIEF=1: only the policy-step comparisons (steps 1 and 3)
+if [ "${BRIEF:-0}" != 1 ]; then  # BRIEF=1: only the policy-step comparisons and the replay (steps 1, 3, 4)
 timeout 150 python3 scripts/bench_kernel.py --blocks 32 64 128 --warps 4 8 --out "$O/bench_kernel_gpu.json" 2>&1 \
   | tee "$O/bench_kernel.log" | grep -v -i warn | tail -9
 pack
@@ -36,6 +37,10 @@ for p in BF16_BF16_F32_X6 TF32_TF32_F32_X3; do
     --save-actions "$O/act_$p.npz" --out "$O/bp_$p.json" 2>&1 | tee "$O/bp_$p.log" | grep -v -i warn | grep "^| 36\|Error\|error" | tail -5
   pack
 done
+# the replay's lax.scan unroll (sweep --replay-unroll): one epoch of Trainer.learn, 36 agents, 50k rows each
+timeout 180 python3 scripts/bench_replay.py --agents 36 --fill 50000 --unroll 1 4 8 --repeats 2 \
+  --out "$O/bench_replay_gpu.json" 2>&1 | tee "$O/bench_replay.log" | grep -v -i warn | grep "^| [0-9]\|Error\|error" | tail -5
+pack
 python3 - "$O" <<'PY'
 import glob, os, sys, numpy as np
 o, k = sys.argv[1], "agents36_unrolled"
