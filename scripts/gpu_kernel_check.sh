@@ -7,7 +7,7 @@
 #   2. a device trace of the pallas step (kernels per call, busy vs span), appended to the xla profile;
 #   3. the policy step with the XLA rollout at the float32-accurate dot algorithms BF16_BF16_F32_X6 and
 #      TF32_TF32_F32_X3 (tensor cores), their actions against float32's;
-#   4. one replay epoch (Trainer.learn) of 36 agents at lax.scan unroll 1, 4, 8 (scripts/bench_replay.py);
+#   4. one replay epoch (Trainer.learn) of 36 agents at lax.scan unroll 1 and 4 (scripts/bench_replay.py);
 #   5. one training episode, 36 agents, xla vs pallas (collection and learning seconds; EPISODES=0 skips it).
 # BRIEF=1 runs steps 1, 3 and 4 only (about 5 minutes less).
 # Every step has a timeout (a compile that hangs must not eat the command). Results, with every step's whole log (<step>.log), packed into $OUT/kernel_check.tgz (at most 8 files come back):
@@ -38,7 +38,7 @@ for p in BF16_BF16_F32_X6 TF32_TF32_F32_X3; do
   pack
 done
 # the replay's lax.scan unroll (sweep --replay-unroll): one epoch of Trainer.learn, 36 agents, 50k rows each
-timeout 180 python3 scripts/bench_replay.py --agents 36 --fill 50000 --unroll 1 4 8 --repeats 2 \
+timeout 150 python3 scripts/bench_replay.py --agents 36 --fill 50000 --unroll 1 4 --repeats 2 \
   --out "$O/bench_replay_gpu.json" 2>&1 | tee "$O/bench_replay.log" | grep -v -i warn | grep "^| [0-9]\|Error\|error" | tail -5
 pack
 python3 - "$O" <<'PY'
