@@ -99,8 +99,8 @@ def parse_args(argv=None):
                         "change any result")
     p.add_argument("--replay-unroll", type=int, default=1,
                    help="minibatch steps per iteration of the replay's compiled loop (lax.scan unroll, default 1): "
-                        "the same steps in the same order, a larger program, equal up to float32 rounding (not bitwise); "
-                        "recorded in the checkpoint fingerprint")
+                        "the same steps in the same order, a larger program, equal up to float32 rounding (not "
+                        "bitwise); recorded in the checkpoint fingerprint")
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")

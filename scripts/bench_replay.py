@@ -9,7 +9,8 @@ Per unroll factor: the first epoch (compile included), the median of ``--repeats
 the speed-up against the first factor given, and the largest parameter difference from it after one epoch from
 the same state (float32 rounding: the unrolled program is compiled differently).
 
-    python scripts/bench_replay.py [--agents 36] [--fill 50000] [--unroll 1 4 8] [--out results/bench_replay_<platform>.json]
+    python scripts/bench_replay.py [--agents 36] [--fill 50000] [--unroll 1 4 8]
+                                   [--out results/bench_replay_<platform>.json]
 """
 from __future__ import annotations
 
