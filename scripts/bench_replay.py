@@ -64,8 +64,8 @@ def bench(agents: int, fill: int, unrolls, chunk: int, repeats: int, task: str):
         st0 = random_buffers(tr, tr.init(jax.random.split(jax.random.key(0), agents), hypers), fill)
         t0 = time.perf_counter()
         st1, m = tr.learn(st0, keys)  # compile + one epoch
-        params = [np.asarray(x) for x in jax.tree.leaves(st1.agents.lira.params)]
         first = time.perf_counter() - t0
+        params = [np.asarray(x) for x in jax.tree.leaves(st1.agents.lira.params)]  # host copies, before donation
         times, st = [], st1
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -74,8 +74,9 @@ def bench(agents: int, fill: int, unrolls, chunk: int, repeats: int, task: str):
             times.append(time.perf_counter() - t0)
         med = float(np.median(times))
         n = float(np.mean(m["train_steps"]))
-        diff = 0.0 if ref is None else max(float(np.max(np.abs(x - y))) for x, y in zip(params, ref))
-        ref = params if ref is None else ref
+        if ref is None:
+            ref = params
+        diff = max(float(np.max(np.abs(x - y))) for x, y in zip(params, ref))
         r = dict(agents=agents, fill=fill, unroll=u, chunk=chunk, first_epoch_s=first, learn_s=med,
                  train_steps=n, train_steps_per_s=n / med, max_param_diff_vs_first=diff,
                  finite=bool(all(np.all(np.isfinite(x)) for x in params)))
