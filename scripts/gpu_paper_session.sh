@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # The whole Tail3 paper run (issue 5) in as few GPU commands as possible, each one the same call:
 #   RUN=/tmp/runs/paper bash scripts/gpu_paper_session.sh
-# The first command on a machine decides the planner's rollout on this card: it times the 36-agent policy step
-# with --rollout xla and pallas (scripts/bench_policy.py, 200 calls each), compares the executed actions, and
+# With PALLAS=1 the first command on a machine decides the planner's rollout on this card: it times the 36-agent
+# policy step with --rollout xla and pallas (scripts/bench_policy.py, 200 calls each), compares the executed actions, and
 # keeps pallas only if it compiled, its actions match xla's to ACT_TOL (default 0.05) and its median step is
 # at least 5 % faster. The choice is written to $RUN/rollout so that every later command resumes the same run
 # (the checkpoint fingerprint includes the rollout). Then it runs scripts/gpu_paper_run.sh with what is left of
 # CMD_LIMIT (default 560 s). Chain further calls within the machine's warm window until "sweep exit code 0";
 # the call that completes the run also writes $OUT/gap_decomposition_gpu.{json,md} from its checkpoints.
+# Without PALLAS=1 (or REQUIRE=pallas) it writes xla at once and spends no GPU time on the comparison: on an H200
+# the pallas policy step of 36 agents did not compile within 360 s (results/kernel_check_h200/).
 # REQUIRE=pallas: start the run only if pallas was chosen; otherwise exit with code 3 right after the choice (so
 # that the same command can go on with other work, e.g. `...; [ $? = 3 ] && bash scripts/gpu_paper_run.sh ...`).
 set -u
@@ -20,6 +22,11 @@ fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 O=/tmp/session_out  # packed into $OUT/rollout_choice.tgz (at most 8 files come back)
+[ "${REQUIRE:-}" = pallas ] && PALLAS=1
+if [ ! -f "$RUN/rollout" ] && [ "${PALLAS:-0}" != 1 ]; then
+  echo xla > "$RUN/rollout"
+  echo "rollout: xla (pallas not tried; PALLAS=1 tries it)"
+fi
 if [ ! -f "$RUN/rollout" ]; then
   rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
   for r in xla pallas; do
