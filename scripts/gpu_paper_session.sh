@@ -26,8 +26,7 @@ O=/tmp/session_out  # packed into $OUT/rollout_choice.tgz (at most 8 files come 
 if [ ! -f "$RUN/rollout" ] && [ "${PALLAS:-0}" != 1 ]; then
   echo xla > "$RUN/rollout"
   echo "rollout: xla (pallas not tried; PALLAS=1 tries it)"
-fi
-if [ ! -f "$RUN/rollout" ]; then
+elif [ ! -f "$RUN/rollout" ]; then
   rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
   for r in xla pallas; do
     # the whole log comes back (bp_<rollout>.log): a failure must say why
