@@ -4,11 +4,13 @@ Why: on an H100 the policy step of 36 agents runs 387 kernels; the mean rollout 
 disturbance-marginalized model (H = 12 steps × K = 4 iterations × [Dense → RMSNorm → Squish] × 2 → Dense)
 is 83 % of their time and most of the launch gaps between them (``results/profile_policy_gpu.md``). This
 kernel runs the whole H-step rollout of a block of candidates in one program, the state and the hidden
-activations staying in registers, so one planner iteration is one launch instead of ≈ 84.
+activations staying in registers, so one planner iteration is one launch instead of ≈ 84. The H steps are one
+``fori_loop`` body (Triton's scf.for): the straight-line form (H copies, 48 float32 dots per program) did not
+finish compiling within 360 s on an H200 (results/kernel_check_h200/).
 
 What it computes is exactly ``model.mean_rollout_return`` (the same layers, RMSNorm over the real width,
-Squish, output scaling and residual state update; the same float32 dots at ``Precision.HIGHEST``), up to float
-rounding: the first layer's dot is split into a state part and an action part (Σ over [s, a] summed in
+Squish, output scaling and residual state update; float32 dots, by default at ``Precision.HIGHEST``; see
+``PRECISIONS``), up to float rounding: the first layer's dot is split into a state part and an action part (Σ over [s, a] summed in
 another order), and Triton's reductions and transcendental functions round differently from XLA's. The
 widths are zero-padded to powers of two (Triton's tiles); padded units stay exactly zero.
 
@@ -84,30 +86,55 @@ _ORDER = ("shift", "scale", "w1s", "w1a", "b1", "g1", "w2", "b2", "g2", "w3", "b
           "reward_mask")
 
 
-def _kernel(s0_ref, a_ref, *refs, horizon, hidden, eps, residual):
+def _kernel(s0_ref, a_ref, *refs, horizon, hidden, eps, residual, precision, loop):
     *w_refs, out_ref = refs
     r = dict(zip(_ORDER, w_refs))
-    hi = jax.lax.Precision.HIGHEST
     block = a_ref.shape[1]
-    s = jnp.broadcast_to(s0_ref[...], (block, s0_ref.shape[1]))
+    s0 = jnp.broadcast_to(s0_ref[...], (block, s0_ref.shape[1]))
     keep = 1.0 if residual else 0.0
+    dot = functools.partial(jnp.dot, precision=precision, preferred_element_type=jnp.float32)
 
     def norm_act(h, g):
         ms = jnp.sum(h * h, axis=1, keepdims=True) / hidden  # padded units are 0: the mean over the real width
         return squish(h * jax.lax.rsqrt(ms + eps) * g)
 
-    total = jnp.zeros((block,), jnp.float32)
-    for t in range(horizon):
-        # the matrices are read where they are used (cached), not held across the unrolled steps
+    def step(t, carry):
+        s, total = carry
+        # the matrices are read where they are used, not held in registers across the steps
         x = (s - r["shift"][...]) / r["scale"][...]
-        h = (jnp.dot(x, r["w1s"][...], precision=hi) + jnp.dot(a_ref[t], r["w1a"][...], precision=hi)
-             + r["b1"][...])
+        h = dot(x, r["w1s"][...]) + dot(a_ref[t], r["w1a"][...]) + r["b1"][...]
         h = norm_act(h, r["g1"][...])
-        h = norm_act(jnp.dot(h, r["w2"][...], precision=hi) + r["b2"][...], r["g2"][...])
-        loc = (jnp.dot(h, r["w3"][...], precision=hi) + r["b3"][...]) * r["out_scale"][...]
+        h = norm_act(dot(h, r["w2"][...]) + r["b2"][...], r["g2"][...])
+        loc = (dot(h, r["w3"][...]) + r["b3"][...]) * r["out_scale"][...]
         total = total + jnp.sum(loc * r["reward_mask"][...], axis=1)
-        s = (keep * s + loc) * r["state_mask"][...]
-    out_ref[...] = total
+        return (keep * s + loc) * r["state_mask"][...], total
+
+    carry = (s0, jnp.zeros((block,), jnp.float32))
+    if loop:  # one compiled step body (scf.for): compile time independent of H
+        carry = jax.lax.fori_loop(0, horizon, step, carry)
+    else:  # H copies of the body, straight-line
+        for t in range(horizon):
+            carry = step(t, carry)
+    out_ref[...] = carry[1]
+
+
+#: dot precisions of the kernel: ``highest`` (float32 FMA dots, Triton's "ieee"; what XLA computes at
+#: Precision.HIGHEST) and the float32-accurate tensor-core algorithms of ``--matmul-precision``
+#: (``lax.DotAlgorithmPreset``): TF32 ×3 and bfloat16 ×6 splits of each operand.
+PRECISIONS = ("highest", "TF32_TF32_F32_X3", "BF16_BF16_F32_X6")
+
+
+def dot_precision(name: str | None = None):
+    """The ``precision=`` of the kernel's dots for ``name`` (default: the current ``jax_default_matmul_precision``
+    when it is one of ``PRECISIONS``, else ``highest``: the kernel never drops below float32 accuracy unasked)."""
+    if name is None:
+        cur = jax.config.jax_default_matmul_precision
+        name = cur if cur in PRECISIONS else "highest"
+    if name not in PRECISIONS:
+        raise ValueError(f"precision={name!r} is invalid for the Pallas rollout: allowed {PRECISIONS}")
+    if name == "highest":
+        return jax.lax.Precision.HIGHEST
+    return getattr(jax.lax.DotAlgorithmPreset, name)
 
 
 def _triton_params(num_warps):
@@ -119,15 +146,18 @@ def _triton_params(num_warps):
 
 
 def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 64, interpret: bool = False,
-                        num_warps=None):
+                        num_warps=None, precision: str | None = None, loop: bool = True):
     """``model.mean_rollout_return`` as one Pallas kernel: s0 [obs_dim], actions [N, H, m] → returns [N].
 
     ``block`` candidates per program (a power of two ≥ 16; N is padded to a multiple). vmap it over agents
     (Pallas adds a grid axis). ``interpret``: run through the Pallas interpreter (CPU tests). ``num_warps``:
-    Triton warps per program (default: Triton's).
+    Triton warps per program (default: Triton's). ``precision``: one of ``PRECISIONS`` (default: see
+    ``dot_precision``). ``loop``: the H steps as one ``fori_loop`` body (default; the straight-line form, H
+    copies of the body, did not finish compiling in 360 s for the 36-agent policy step on an H200).
     """
     if block < 16 or block & (block - 1):
         raise ValueError(f"block={block}: must be a power of two >= 16")
+    prec = dot_precision(precision)
     n, horizon, m = actions.shape
     p = pack(model, params)
     sp, mp = p["w1s"].shape[0], p["w1a"].shape[0]
@@ -142,7 +172,8 @@ def mean_rollout_return(model: WorldModel, params, s0, actions, *, block: int = 
     full = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)  # noqa: E731
     weights = [p[k] for k in _ORDER]
     out = pl.pallas_call(
-        functools.partial(_kernel, horizon=horizon, hidden=float(hidden), eps=eps, residual=model.residual),
+        functools.partial(_kernel, horizon=horizon, hidden=float(hidden), eps=eps, residual=model.residual,
+                          precision=prec, loop=loop),
         out_shape=jax.ShapeDtypeStruct((n_pad,), jnp.float32),
         grid=(n_pad // block,),
         in_specs=[full(s0p), pl.BlockSpec((a.shape[0], block, mp), lambda i: (0, i, 0))] + [full(x) for x in weights],

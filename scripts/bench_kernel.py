@@ -26,6 +26,10 @@ def main():
     ap.add_argument("--blocks", type=int, nargs="+", default=[16, 32, 64, 128])
     ap.add_argument("--warps", type=int, nargs="+", default=[4, 8])
     ap.add_argument("--calls", type=int, default=200)
+    ap.add_argument("--precisions", nargs="+", default=["highest"],
+                    help="the kernel's dot precisions (lira_jax.kernels.PRECISIONS); the XLA reference is always highest")
+    ap.add_argument("--forms", nargs="+", default=["fori"], choices=["fori", "unrolled"],
+                    help="the kernel's H steps as one fori_loop body (the default) or straight-line")
     ap.add_argument("--interpret", action="store_true", help="the Pallas interpreter (CPU check of the script)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -53,7 +57,9 @@ def main():
                               maxval=1)
 
     def timed(fn):
+        t0 = time.perf_counter()
         out = jax.block_until_ready(fn(params, s0, acts))
+        timed.compile_s = time.perf_counter() - t0
         ts = []
         for _ in range(args.calls):
             t0 = time.perf_counter()
@@ -62,32 +68,39 @@ def main():
         return out, float(np.median(ts) * 1e6), float(np.percentile(ts, 99) * 1e6)
 
     ref, med, p99 = timed(jax.jit(jax.vmap(lambda p, s, a: mean_rollout_return(model, p, s, a, unroll=True))))
-    rows = [{"rollout": "xla", "block": None, "warps": None, "median_us": med, "p99_us": p99, "max_rel_diff": 0.0}]
+    rows = [{"rollout": "xla", "precision": "highest", "form": "unrolled", "block": None, "warps": None,
+             "first_call_s": timed.compile_s, "median_us": med, "p99_us": p99, "max_rel_diff": 0.0}]
     print(json.dumps(rows[-1]), flush=True)
     scale = float(jnp.max(jnp.abs(ref)))
-    for b in args.blocks:
-        for w in ([None] if args.interpret else args.warps):
-            fn = jax.jit(jax.vmap(lambda p, s, a, b=b, w=w: kernels.mean_rollout_return(
-                model, p, s, a, block=b, num_warps=w, interpret=args.interpret)))
-            try:
-                out, med, p99 = timed(fn)
-                diff = float(jnp.max(jnp.abs(out - ref))) / scale
-            except Exception as e:  # a block/warps combination Triton cannot compile
-                print(f"block {b} warps {w}: {type(e).__name__}: {str(e)[:300]}", flush=True)
-                continue
-            rows.append({"rollout": "pallas", "block": b, "warps": w, "median_us": med, "p99_us": p99,
-                         "max_rel_diff": diff})
-            print(json.dumps(rows[-1]), flush=True)
+    for prec in args.precisions:
+        for form in args.forms:
+            for b in args.blocks:
+                for w in ([None] if args.interpret else args.warps):
+                    fn = jax.jit(jax.vmap(lambda p, s, a, b=b, w=w, prec=prec, form=form: kernels.mean_rollout_return(
+                        model, p, s, a, block=b, num_warps=w, interpret=args.interpret, precision=prec,
+                        loop=form == "fori")))
+                    try:
+                        out, med, p99 = timed(fn)
+                        diff = float(jnp.max(jnp.abs(out - ref))) / scale
+                    except Exception as e:  # a block/warps combination Triton cannot compile
+                        print(f"{prec} {form} block {b} warps {w}: {type(e).__name__}: {str(e)[:300]}", flush=True)
+                        continue
+                    rows.append({"rollout": "pallas", "precision": prec, "form": form, "block": b, "warps": w,
+                                 "first_call_s": timed.compile_s, "median_us": med, "p99_us": p99,
+                                 "max_rel_diff": diff})
+                    print(json.dumps(rows[-1]), flush=True)
     out = args.out or f"results/bench_kernel_{dev.platform}.json"
     info = {"platform": dev.platform, "device_kind": dev.device_kind, "jax": jax.__version__, "agents": args.agents,
             "candidates": args.candidates, "interpret": args.interpret}
     md = [f"# The planner's returns function ({info['device_kind']}, jax {info['jax']})", "",
           f"{args.agents} agents × {args.candidates} candidates × H = 12 (one planner iteration's rollout), full "
-          "float32; max rel diff = largest |returns − XLA returns| / max |XLA returns|.", "",
-          "| rollout | block | warps | median µs | p99 µs | max rel diff |", "|---|---|---|---|---|---|"]
+          "float32 XLA reference; max rel diff = largest |returns − XLA returns| / max |XLA returns|; first call = "
+          "compile + one call.", "",
+          "| rollout | precision | form | block | warps | first call s | median µs | p99 µs | max rel diff |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['rollout']} | {r['block'] or '-'} | {r['warps'] or '-'} | {r['median_us']:.0f} | "
-                  f"{r['p99_us']:.0f} | {r['max_rel_diff']:.2g} |")
+        md.append(f"| {r['rollout']} | {r['precision']} | {r['form']} | {r['block'] or '-'} | {r['warps'] or '-'} | "
+                  f"{r['first_call_s']:.1f} | {r['median_us']:.0f} | {r['p99_us']:.0f} | {r['max_rel_diff']:.2g} |")
     write_results(out, {"info": info, "rows": rows}, md)
 
 

@@ -35,24 +35,7 @@ elif [ ! -f "$RUN/rollout" ]; then
     echo "bench_policy --rollout $r: exit code $? (124: the 150-s timeout)"
     grep -v -i warn "$O/bp_$r.log" | grep "^| 36" | tail -2
   done
-  python3 - "$O" "$RUN/rollout" "${ACT_TOL:-0.05}" <<'PY'
-import json, sys
-import numpy as np
-o, dest, tol = sys.argv[1], sys.argv[2], float(sys.argv[3])
-choice, why = "xla", ""
-try:
-    x, p = (json.load(open(f"{o}/bp_{r}.json"))["rows"][0]["median_ms"] for r in ("xla", "pallas"))
-    k = "agents36_unrolled"
-    d = float(np.max(np.abs(np.load(f"{o}/act_xla.npz")[k] - np.load(f"{o}/act_pallas.npz")[k])))
-    why = f"policy step xla {x:.2f} ms, pallas {p:.2f} ms, executed actions max |diff| {d:.3g}"
-    if d <= tol and p <= 0.95 * x:
-        choice = "pallas"
-except Exception as e:  # a benchmark did not compile or run here (see bp_<rollout>.log)
-    why = f"a policy-step benchmark failed: {e!r}"
-print(f"rollout: {choice} ({why})")
-open(dest, "w").write(choice + "\n")
-json.dump(dict(choice=choice, why=why), open(f"{o}/rollout_choice.json", "w"))
-PY
+  python3 scripts/choose_rollout.py "$O" "$RUN/rollout" "${ACT_TOL:-0.05}"
   [ -n "${OUT:-}" ] && tar czf "$OUT/rollout_choice.tgz" -C "$O" .
 fi
 R=$(cat "$RUN/rollout" 2>/dev/null || echo xla)

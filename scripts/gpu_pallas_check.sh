@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Does the fused Pallas rollout (lira_jax.kernels) compile on this GPU now that its H steps are one fori_loop body,
+# and at which dot precision is it fastest? About 3-5 minutes, side by side on one card:
+#   1. the returns function alone (scripts/bench_kernel.py, 36 agents × 256 candidates × H = 12, blocks 32/64,
+#      4 warps), one process per kernel dot precision (highest = float32 FMA, TF32_TF32_F32_X3, BF16_BF16_F32_X6),
+#      each with a 100-s timeout; first call (compile) seconds, median µs, largest difference from XLA float32;
+#   2. the 36-agent policy step (scripts/bench_policy.py, unrolled planner, 1024 candidates) with --rollout xla and
+#      pallas at float32, and pallas at each precision that compiled in 1 (its XLA parts at that precision too).
+# Results and whole logs: $OUT/pallas_check.tgz. CHOOSE=FILE: write the rollout for a run to FILE (read by
+# scripts/gpu_paper_session.sh as $RUN/rollout): pallas if its float32 policy step compiled, its executed actions
+# are within ACT_TOL (default 0.05) of xla's and its median step is at least 5 % faster; else xla.
+set -u
+if [ ! -d /tmp/site/mujoco ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+O=/tmp/pallas_out; rm -rf "$O"; mkdir -p "$O"
+pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/pallas_check.tgz" -C "$O" .; fi; }
+nvidia-smi -L
+ok=()
+for p in highest TF32_TF32_F32_X3 BF16_BF16_F32_X6; do
+  timeout 100 python3 scripts/bench_kernel.py --candidates 256 --blocks 32 64 --warps 4 --calls 100 --precisions $p \
+    --out "$O/bk_$p.json" > "$O/bk_$p.log" 2>&1
+  echo "bench_kernel --precisions $p: exit code $? (124: the 100-s timeout)"
+  grep '^{' "$O/bk_$p.log" | cut -c1-240
+  grep -q '"rollout": "pallas"' "$O/bk_$p.log" && ok+=("$p")
+  pack
+done
+for r in xla pallas; do
+  timeout 120 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout $r \
+    --save-actions "$O/act_$r.npz" --out "$O/bp_$r.json" > "$O/bp_$r.log" 2>&1
+  echo "bench_policy --rollout $r: exit code $?"; grep "^| 36" "$O/bp_$r.log" | tail -1
+  pack
+  [ ${#ok[@]} = 0 ] && break
+done
+for p in "${ok[@]}"; do
+  [ "$p" = highest ] && continue
+  timeout 100 python3 scripts/bench_policy.py --agents 36 --loops unrolled --cases act --rollout pallas --precision $p \
+    --save-actions "$O/act_pallas_$p.npz" --out "$O/bp_pallas_$p.json" > "$O/bp_pallas_$p.log" 2>&1
+  echo "bench_policy --rollout pallas --precision $p: exit code $?"; grep "^| 36" "$O/bp_pallas_$p.log" | tail -1
+  pack
+done
+python3 - "$O" <<'PY'
+import glob, os, sys, numpy as np
+o, k = sys.argv[1], "agents36_unrolled"
+if os.path.exists(f"{o}/act_xla.npz"):
+    ref = np.load(f"{o}/act_xla.npz")[k]
+    for f in sorted(glob.glob(f"{o}/act_pallas*.npz")):
+        print(f"{os.path.basename(f)[4:-4]}: executed actions max |diff| from xla float32 "
+              f"{float(np.max(np.abs(np.load(f)[k] - ref))):.3g}")
+PY
+if [ -n "${CHOOSE:-}" ]; then
+  python3 scripts/choose_rollout.py "$O" "$CHOOSE" "${ACT_TOL:-0.05}"
+fi
