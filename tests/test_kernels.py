@@ -68,7 +68,8 @@ def test_agent_with_the_kernel_plans_like_the_xla_agent():
         agent_lib.make(cfg, mcfg, rollout="triton")
 
 
-def test_vmapped_agents_with_the_kernel_lower_for_cuda_through_triton():
+@pytest.mark.parametrize("precision", ["highest", "TF32_TF32_F32_X3"])
+def test_vmapped_agents_with_the_kernel_lower_for_cuda_through_triton(precision):
     """The sweep's case (the kernel vmapped over agents inside the planner) lowers for a GPU on this CPU machine,
     through Triton: jax >= 0.10 lowers a plain ``pallas_call`` to Mosaic GPU, which has no vmapped grids (that
     assertion is what the first GPU try of --rollout pallas met)."""
@@ -81,8 +82,9 @@ def test_vmapped_agents_with_the_kernel_lower_for_cuda_through_triton():
     args = (state.lira.params, state.lira.hyper, state.planner, jnp.zeros((2, OBS)),
             jax.random.split(jax.random.key(1), 2))
     triton = "__gpu$xla.gpu.triton"
-    exported = jax.export.export(step, platforms=["cuda"],
-                                 disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(triton)])(*args)
+    with jax.default_matmul_precision(precision):
+        exported = jax.export.export(step, platforms=["cuda"],
+                                     disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(triton)])(*args)
     targets = set(re.findall(r"custom_call @([\w$.]+)", exported.mlir_module()))
     assert triton in targets, targets
     assert exported.out_avals[0].shape == (2, ACT)
@@ -128,3 +130,26 @@ def test_sweep_with_the_kernel_matches_the_xla_sweep(tmp_path):
         assert a[k] == pytest.approx(b[k], rel=1e-3, abs=1e-3), k
     for name in evals["xla"]:
         np.testing.assert_allclose(evals["pallas-interpret"][name], evals["xla"][name], rtol=1e-2, atol=1e-2)
+
+
+def test_kernel_precision_follows_the_float32_accurate_matmul_presets_and_refuses_others():
+    assert kernels.dot_precision("highest") == jax.lax.Precision.HIGHEST
+    with jax.default_matmul_precision("TF32_TF32_F32_X3"):
+        assert kernels.dot_precision() == jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3
+    with jax.default_matmul_precision("bfloat16"):  # a lossy level is not followed: the kernel stays float32
+        assert kernels.dot_precision() == jax.lax.Precision.HIGHEST
+    model, params = _model_and_params(jax.random.key(0))
+    with pytest.raises(ValueError, match="allowed"):
+        kernels.mean_rollout_return(model, params, jnp.zeros(OBS), jnp.zeros((16, 12, ACT)), precision="tf32")
+
+
+def test_the_fori_and_the_straight_line_kernel_agree():
+    model, params = _model_and_params(jax.random.key(0), **STATS)
+    s0 = jax.random.normal(jax.random.key(1), (OBS,))
+    actions = jax.random.uniform(jax.random.key(2), (16, 12, ACT), minval=-1, maxval=1)
+    outs = [jax.jit(lambda p, s, a, lp=lp: kernels.mean_rollout_return(model, p, s, a, block=16, interpret=True,
+                                                                        loop=lp))(params, s0, actions)
+            for lp in (True, False)]
+    assert float(jnp.std(outs[0])) > 1e-2
+    np.testing.assert_allclose(np.asarray(outs[0]), np.asarray(outs[1]), rtol=1e-5,
+                               atol=1e-5 * float(jnp.max(jnp.abs(outs[1]))))
