@@ -8,6 +8,11 @@ counter, the per-episode metric history and a fingerprint of the configuration.
 Orbax writes each checkpoint to a temporary directory and renames it when complete, so a run killed
 mid-save keeps its previous checkpoint. A checkpoint written by a different configuration is refused
 with the list of differing fields.
+
+``slim`` copies a finished run's last checkpoint without its buffers and optimizer states (an
+*evaluation-only* checkpoint, ≈ a quarter of the state and none of the buffer rows): a run directory holding
+only such a checkpoint resumes straight to its evaluation and report on another machine, and refuses to
+train further.
 """
 from __future__ import annotations
 
@@ -28,6 +33,17 @@ from lira_jax import buffer as buffer_lib
 
 class ConfigMismatchError(ValueError):
     """Raised when resuming from a checkpoint written by a different configuration."""
+
+
+#: the parts of the saved state that an evaluation-only checkpoint (``slim``) drops: only training needs them
+SLIM_DROPS = (("lira", "opt_state"),)
+
+
+def _merge(like: dict, saved: dict) -> dict:
+    """``saved`` where it has a value, ``like`` elsewhere (state dicts of the same structure)."""
+    if not isinstance(like, dict):
+        return saved
+    return {k: (_merge(v, saved[k]) if k in saved else v) for k, v in like.items()}
 
 
 def fingerprint(config: dict) -> str:
@@ -73,6 +89,19 @@ def config_record(parts: dict, exclude: Optional[dict] = None) -> tuple[dict, di
 
 
 _MISSING = "<missing>"
+
+
+def saved_config(directory: str) -> Optional[dict]:
+    """The configuration recorded in the latest checkpoint of ``directory`` (None if it holds none)."""
+    directory = os.path.abspath(os.fspath(directory))
+    if not os.path.isdir(directory):
+        return None
+    with ocp.CheckpointManager(directory, item_names=("state", "buffers", "meta"),
+                               options=ocp.CheckpointManagerOptions(read_only=True, create=False)) as mgr:
+        step = mgr.latest_step()
+        if step is None:
+            return None
+        return mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"].get("config")
 
 
 def _diff(a: dict, b: dict, prefix="", defaults=None) -> list[str]:
@@ -201,15 +230,55 @@ class RunCheckpointer:
         self._mgr.wait_until_finished()
 
     def restore(self, episode: int, state_like, buffers_like: buffer_lib.Buffer):
-        """(state, buffers, key, meta) of ``episode``, shaped like the given fresh state and buffers."""
+        """(state, buffers, key, meta) of ``episode``, shaped like the given fresh state and buffers. For an
+        evaluation-only checkpoint (``meta["extra"]["eval_only"]``, written by ``slim``) the dropped parts come
+        from ``state_like`` and the buffers are ``buffers_like``."""
         meta = self.check_config(episode)
-        restored = self._mgr.restore(episode, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(), buffers=ocp.args.StandardRestore()))
-        state = serialization.from_state_dict(jax.device_get(state_like), restored["state"])
+        eval_only = bool(meta.get("extra", {}).get("eval_only"))
+        items = dict(state=ocp.args.StandardRestore())
+        if not eval_only:
+            items["buffers"] = ocp.args.StandardRestore()
+        restored = self._mgr.restore(episode, args=ocp.args.Composite(**items))
+        like = serialization.to_state_dict(jax.device_get(state_like))
+        saved = _merge(like, restored["state"]) if eval_only else restored["state"]
+        state = serialization.from_state_dict(jax.device_get(state_like), saved)
         state = jax.tree.map(lambda like, x: jnp.asarray(x, like.dtype), state_like, state)
-        buffers = _untrim_buffers(restored["buffers"], buffers_like)
+        buffers = buffers_like if eval_only else _untrim_buffers(restored["buffers"], buffers_like)
         key = jax.random.wrap_key_data(jnp.asarray(meta["key_data"], jnp.uint32))
         return state, buffers, key, meta
 
     def close(self):
         self._mgr.close()  # waits for a background write first
+
+
+def slim(src: str, dst: str, episode: Optional[int] = None) -> int:
+    """Write an evaluation-only copy of checkpoint ``episode`` (default: the latest) of the checkpoint directory
+    ``src`` into the new checkpoint directory ``dst``: the state without ``SLIM_DROPS`` (optimizer states), no
+    buffers, the same metadata and fingerprint, marked ``eval_only``. Returns the episode. A run whose
+    ``checkpoints`` directory holds it restores its parameters, λ/γ/Δ and planner state, evaluates and reports,
+    but does not train further (``train.run_group`` refuses)."""
+    src, dst = os.path.abspath(os.fspath(src)), os.path.abspath(os.fspath(dst))
+    if os.path.exists(dst) and os.listdir(dst):
+        raise FileExistsError(f"{dst} is not empty: slim writes a new checkpoint directory")
+    items = ("state", "buffers", "meta")
+    with ocp.CheckpointManager(src, item_names=items,
+                               options=ocp.CheckpointManagerOptions(read_only=True, create=False)) as mgr:
+        episode = mgr.latest_step() if episode is None else int(episode)
+        if episode is None or episode not in mgr.all_steps():
+            raise FileNotFoundError(f"no checkpoint {'' if episode is None else episode} in {src} "
+                                    f"(has {sorted(mgr.all_steps())})")
+        r = mgr.restore(episode, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                         meta=ocp.args.JsonRestore()))
+    state, meta = dict(r["state"]), dict(r["meta"])
+    for path in SLIM_DROPS:
+        node = state
+        for k in path[:-1]:
+            node = node.get(k, {})
+        node.pop(path[-1], None)
+    meta["extra"] = {**dict(meta.get("extra") or {}), "eval_only": True}
+    with ocp.CheckpointManager(dst, item_names=items,
+                               options=ocp.CheckpointManagerOptions(create=True,
+                                                                    enable_async_checkpointing=False)) as mgr:
+        mgr.save(episode, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                  meta=ocp.args.JsonSave(meta)))
+    return episode

@@ -342,6 +342,39 @@ def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
     return groups
 
 
+#: the LiRAConfig fields of the data normalization (envs.worm.normalization), and how far (relative) a
+#: checkpoint's values may be from this machine's for the run to keep the checkpoint's
+NORMALIZATION_FIELDS = ("input_shift", "input_scale", "output_scale")
+NORMALIZATION_RTOL = 1e-6
+
+
+def _saved_normalization(members, ckpt_dir):
+    """``members`` with the normalization recorded in ``ckpt_dir``'s latest checkpoint, where it agrees with this
+    machine's to ``NORMALIZATION_RTOL``. The statistics come from a native MuJoCo simulation whose last digits
+    differ between CPUs (≈ 1e-9 relative between the GPU host and this project's CPU machine), so without this a
+    run could not be resumed, nor evaluated, on another machine: the checkpoint fingerprint compares the values
+    exactly. Values further apart (another simulator or task definition) are left alone, and the fingerprint
+    check refuses the checkpoint with the differences."""
+    import dataclasses
+
+    import numpy as np
+
+    from lira_jax.checkpoint import saved_config
+
+    saved = (saved_config(ckpt_dir) or {}).get("lira") or {}
+    out = []
+    for c, cfg in members:
+        rec = saved.get(c) or {}
+        new = {}
+        for f in NORMALIZATION_FIELDS:
+            mine, theirs = getattr(cfg, f), rec.get(f)
+            if (theirs is not None and tuple(theirs) != tuple(mine) and len(theirs) == len(mine)
+                    and np.allclose(theirs, mine, rtol=NORMALIZATION_RTOL, atol=0.0)):
+                new[f] = tuple(float(x) for x in theirs)
+        out.append((c, dataclasses.replace(cfg, **new) if new else cfg))
+    return out
+
+
 def _backends(args_backend, args_eval_backend):
     import jax
 
@@ -410,6 +443,7 @@ def group_setups(resolved: dict, tasks=None):
         groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size,
                            **overrides)
         for gname, members in groups.items():
+            members = _saved_normalization(members, os.path.join(resolved["out"], task, gname, "checkpoints"))
             labels, hypers = [], []
             for c, cfg in members:
                 offset = resolved.get("seed_offset", 0)

@@ -534,6 +534,11 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
             raise RunExistsError(f"{run_dir} already holds a checkpoint (episode {latest}); pass --resume "
                                  "to continue it, or choose another --out directory")
         agents, buffers, saved_key, meta = ckpt.restore(latest, state.agents, state.buffers)
+        if meta.get("extra", {}).get("eval_only") and latest < cfg.episodes:
+            raise RuntimeError(
+                f"{run_dir}: its checkpoint (episode {latest}) is evaluation-only (checkpoint.slim: no buffers, no "
+                f"optimizer states); it cannot train on to episode {cfg.episodes}. Evaluate it with its own "
+                f"--episodes {latest}, or resume the full checkpoint it came from")
         if not np.array_equal(np.asarray(jax.random.key_data(saved_key)),
                               np.asarray(jax.random.key_data(run_keys))):
             raise RuntimeError("checkpoint PRNG key differs from this run's key (same config fingerprint)")

@@ -318,6 +318,56 @@ def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path, c
     assert e.value.code == 2
 
 
+def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_train(reference_run, tmp_path,
+                                                                                    cache_dir):
+    """scripts/slim_run.py: the copy drops the buffers and optimizer states; --resume on it evaluates and
+    reports without training, with the full run's test returns; asking it for more episodes is refused."""
+    ref_out, _ = reference_run
+    out = tmp_path / "slim"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "slim_run.py"), str(ref_out), str(out),
+                        "--tar", str(tmp_path / "slim.tgz")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    ck = os.path.join(out, "tail3", "main", "checkpoints", str(EPISODES))
+    assert os.path.isdir(os.path.join(ck, "state")) and not os.path.exists(os.path.join(ck, "buffers"))
+    main = os.path.join(out, "tail3", "main")
+    os.remove(os.path.join(main, "eval.json"))
+    _sweep(out, "--resume")
+    assert _rows(out) == _rows(ref_out)
+    with open(os.path.join(main, "eval.json")) as f, \
+            open(os.path.join(ref_out, "tail3", "main", "eval.json")) as g:
+        assert json.load(f)["returns"] == json.load(g)["returns"]
+    assert os.path.exists(os.path.join(out, "tail3", "summary.md"))
+    with pytest.raises(RuntimeError, match="evaluation-only"):
+        _sweep(out, "--resume", "--no-eval", "--no-report", episodes=EPISODES + 1)
+
+
+@pytest.mark.parametrize("rel, ok", [(1e-9, True), (1e-3, False)])
+def test_a_run_resumes_with_its_own_normalization_across_machines(reference_run, tmp_path, cache_dir, monkeypatch,
+                                                                 rel, ok):
+    """The normalization statistics come from a MuJoCo simulation whose last digits differ between CPUs: another
+    machine's values (here: ours × (1 + 1e-9)) resume the run with the checkpoint's values; values 1e-3 apart are
+    refused with the differences."""
+    import envs.worm as worm
+    from lira_jax import sweep
+    from lira_jax.checkpoint import ConfigMismatchError
+
+    ref_out, _ = reference_run
+    out = tmp_path / "moved"
+    shutil.copytree(ref_out, out)
+    mine = worm.normalization
+    monkeypatch.setattr(worm, "normalization",
+                        lambda task: {k: tuple(x * (1 + rel) for x in v) for k, v in mine(task).items()})
+    if not ok:
+        with pytest.raises(ConfigMismatchError, match="input_scale"):
+            _sweep(out, "--resume", "--no-eval", "--no-report")
+        return
+    _sweep(out, "--resume", "--no-eval", "--no-report")
+    assert _rows(out) == _rows(ref_out)
+    args = sweep.parse_args(SMOKE_ARGS + ["--out", str(out)])
+    g = next(sweep.group_setups(sweep.resolve(args)))
+    assert tuple(g.fingerprint["lira"]["proposal"]["input_scale"]) == tuple(mine("tail3")["input_scale"])
+
+
 def test_report_merges_hosts_seed_ranges(tmp_path):
     """Two hosts' outputs (different --seed-offset) below one directory are merged by the report."""
     from lira_jax import report

@@ -1,0 +1,58 @@
+"""An evaluation-only copy of a sweep's run directory, small enough to move to another machine.
+
+    python scripts/slim_run.py RUN_DIR OUT_DIR [--episode N] [--tar OUT.tgz]
+
+Copies every file of RUN_DIR except its checkpoints (sweep.json, rollout, metrics.jsonl, invocations.jsonl,
+eval.json, summaries, figures) and, for every group directory with checkpoints, writes the last (or episode N's)
+checkpoint as an evaluation-only checkpoint (``lira_jax.checkpoint.slim``: no replay buffers, no optimizer
+states; a 36-agent Tail2 paper checkpoint goes from 0.73 GB to ≈ 17 MB). ``python -m lira_jax.sweep <the run's
+arguments> --out OUT_DIR --resume`` then evaluates and reports it without training: this is how a run trained on one
+GPU machine is evaluated on the next one when the first was taken back before its evaluation. ``--tar`` also packs
+OUT_DIR into one gzipped tarball.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tarfile
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir")
+    ap.add_argument("out_dir")
+    ap.add_argument("--episode", type=int, default=None, help="which checkpoint (default: each group's latest)")
+    ap.add_argument("--tar", default=None, help="also write OUT_DIR as this .tgz")
+    args = ap.parse_args()
+    if not os.path.isdir(args.run_dir):
+        ap.error(f"{args.run_dir} is not a directory")
+    if os.path.exists(args.out_dir) and os.listdir(args.out_dir):
+        ap.error(f"{args.out_dir} exists and is not empty")
+    from lira_jax import checkpoint
+
+    groups = 0
+    for root, dirs, files in os.walk(args.run_dir):
+        rel = os.path.relpath(root, args.run_dir)
+        dest = os.path.normpath(os.path.join(args.out_dir, rel))
+        os.makedirs(dest, exist_ok=True)
+        if "checkpoints" in dirs:
+            dirs.remove("checkpoints")
+            ep = checkpoint.slim(os.path.join(root, "checkpoints"), os.path.join(dest, "checkpoints"), args.episode)
+            print(f"{rel}: checkpoint of episode {ep}, evaluation-only")
+            groups += 1
+        for f in files:
+            shutil.copy2(os.path.join(root, f), os.path.join(dest, f))
+    if not groups:
+        sys.exit(f"{args.run_dir} holds no checkpoints directory")
+    if args.tar:
+        with tarfile.open(args.tar, "w:gz") as t:
+            t.add(args.out_dir, arcname=".")
+        print(f"{args.tar}: {os.path.getsize(args.tar) / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()
