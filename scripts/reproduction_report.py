@@ -36,9 +36,26 @@ def load_runs(dirs):
         if not rows:
             continue
         task = rows[0]["task"]
-        runs[task] = dict(dir=d, rows=rows, evals=evals, summary=report.eval_summary(evals),
-                          lam=report.lambda_table(rows), curves=report.curves(rows))
+        # a run trained but not yet evaluated (its machine was taken back first) has no eval records
+        runs[task] = dict(dir=d, rows=rows, evals=evals, summary=report.eval_summary(evals) or {},
+                          lam=report.lambda_table(rows), curves=report.curves(rows),
+                          invocations=_invocations(d))
     return runs
+
+
+LAMBDA_ORDER_STEP = 0.05  # the least step of λ between neighbouring tasks that counts as "smaller" (claim 5)
+
+
+def _invocations(task_dir):
+    """Every group's invocations.jsonl rows (wall time and device of each command that trained it)."""
+    from lira_jax.train import read_jsonl
+
+    rows = []
+    for g in sorted(os.listdir(task_dir)):
+        path = os.path.join(task_dir, g, "invocations.jsonl")
+        if os.path.exists(path):
+            rows += [dict(r, group=g) for r in read_jsonl(path)]
+    return rows
 
 
 def _fmt(m, h, digits=0):
@@ -116,12 +133,22 @@ def claims(runs):
     # 5. λ smaller for fewer tail joints
     lam = {t: runs[t]["lam"]["proposal"]["mean"] for t in ("tail2", "tail3", "tail4")
            if t in runs and "proposal" in runs[t]["lam"]}
+    order = [t for t in ("tail2", "tail3", "tail4") if t in lam]
+    step = LAMBDA_ORDER_STEP
+    broken = any(lam[b] - lam[a] < step for a, b in zip(order, order[1:]) if (a, b) != ("tail2", "tail4"))
     if len(lam) == 3:
-        verdict = "holds" if lam["tail2"] < lam["tail3"] < lam["tail4"] else "does not hold"
+        verdict = "holds" if lam["tail3"] - lam["tail2"] >= step and lam["tail4"] - lam["tail3"] >= step \
+            else "does not hold"
         ev = ", ".join(f"{t} {v:.3f}" for t, v in lam.items())
+    elif broken:  # two neighbouring tasks already out of order: the third cannot mend it
+        missing = [t for t in ("tail2", "tail3", "tail4") if t not in lam]
+        verdict = f"does not hold ({', '.join(missing)} not run)"
+        ev = ", ".join(f"{t} {lam[t]:.3f}" for t in order)
     else:
         verdict, ev = "not run", f"needs Tail2, Tail3, Tail4 Proposal runs; have {sorted(lam) or 'none'}"
-    out.append(("λ is smaller for fewer tail joints (Tail2 < Tail3 < Tail4)", ev, verdict, "strict order of the final λ"))
+    out.append(("λ is smaller for fewer tail joints (Tail2 < Tail3 < Tail4)", ev, verdict,
+                f"holds if the final λ (seed mean over the last 10 % of episodes) grows by at least {step} from Tail2 "
+                "to Tail3 and from Tail3 to Tail4 (smaller steps, such as two λ saturated at 1, are no order)"))
     # 6. Early-learning curriculum: λ first rises then falls
     if t3 and "proposal" in t3["curves"]:
         x, m, _ = t3["curves"]["proposal"]["lambda"]
@@ -237,7 +264,7 @@ def write(runs, out_path, notes_path):
             cells.append(_fmt(*p))
             r = runs.get(t)
             ms = r["summary"].get("metric_stats", {}).get(c) if r else None
-            cells.append(_fmt(*ms) if ms else "not run")
+            cells.append(_fmt(*ms) if ms else ("trained, not yet evaluated" if r else "not run"))
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     lines += ["", "## Table \"balance\" (final λ of Proposal)", "", "| task | paper | ours |", "|---|---|---|"]
     for t in ("tail2", "tail3", "tail4"):
@@ -248,7 +275,10 @@ def write(runs, out_path, notes_path):
                      + " |")
     lines += ["", "## Test returns per disturbance (ours)", ""]
     for t, r in runs.items():
-        st = r["summary"]["stats"]
+        st = r["summary"].get("stats")
+        if not st:
+            lines += [f"**{t}**: trained ({max(x['episode'] for x in r['rows'])} episodes), not yet evaluated.", ""]
+            continue
         names = list(next(iter(st.values())))
         lines += [f"**{t}**", "", "| condition | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
         for c in st:
@@ -261,12 +291,18 @@ def write(runs, out_path, notes_path):
               "|---|---|---|---|---|---|"]
     total = 0.0
     for t, r in runs.items():
+        eps = max(x["episode"] for x in r["rows"])
         for ev in r["evals"]:
             tm = ev.get("timing", {})
-            eps = max(x["episode"] for x in r["rows"])
             lines.append(f"| {t} | {tm.get('device')} | {tm.get('agents')} | {eps} | {tm.get('train_wall_s', 0):.0f} | "
                          f"{tm.get('eval_wall_s', 0):.0f} |")
             total += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
+        if not r["evals"]:  # trained only: the wall time from the commands that trained it
+            wall = sum(x["wall_s"] for x in r["invocations"])
+            devices = ", ".join(sorted({x["device"] for x in r["invocations"]}))
+            agents = len({(x["condition"], x["seed"]) for x in r["rows"]})
+            lines.append(f"| {t} | {devices} | {agents} | {eps} | {wall:.0f} | not yet evaluated |")
+            total += wall
     lines += ["", f"Total: {total:.0f} s of GPU time in these runs.", ""]
     if os.path.exists(notes_path):
         lines += [open(notes_path).read()]
@@ -277,7 +313,7 @@ def write(runs, out_path, notes_path):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3"])
+    ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
     ap.add_argument("--notes", default="docs/reproduction_notes.md")
     args = ap.parse_args()
