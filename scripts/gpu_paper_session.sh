@@ -9,7 +9,7 @@
 # CMD_LIMIT (default 560 s). Chain further calls within the machine's warm window until "sweep exit code 0";
 # the call that completes the run also writes $OUT/gap_decomposition_gpu.{json,md} from its checkpoints.
 # Without PALLAS=1 (or REQUIRE=pallas) it writes xla at once and spends no GPU time on the comparison: on an H200
-# the pallas policy step of 36 agents did not compile within 360 s (results/kernel_check_h200/).
+# the pallas policy step of 36 agents was 2x slower than xla's (8.2 vs 4.0 ms, results/pallas_check_h200/).
 # REQUIRE=pallas: start the run only if pallas was chosen; otherwise exit with code 3 right after the choice (so
 # that the same command can go on with other work, e.g. `...; [ $? = 3 ] && bash scripts/gpu_paper_run.sh ...`).
 set -u
