@@ -60,8 +60,12 @@ def decompose(run_out: str, rows: int):
             print(f"{g.dir}: no checkpoint, skipped", file=sys.stderr)
             continue
         like = g.trainer.init(g.init_keys, g.hypers)
-        agents, buffers, _, _ = ckpt.restore(latest, like.agents, like.buffers)
+        agents, buffers, _, meta = ckpt.restore(latest, like.agents, like.buffers)
         ckpt.close()
+        if meta.get("extra", {}).get("eval_only"):
+            print(f"{g.dir}: an evaluation-only checkpoint (no buffers to decompose the gap on), skipped",
+                  file=sys.stderr)
+            continue
         layout = worm.output_layout(g.task)
         model = g.agent.learner.model
         fn = jax.jit(lambda p, b: per_dim_gap(model, p, b))
