@@ -545,13 +545,13 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
 def main(argv=None):
     args = parse_args(argv)
     resolved = resolve(args)
-    from lira_jax.train import RunExistsError, TimeLimitReached
+    from lira_jax.train import EvalOnlyCheckpointError, RunExistsError, TimeLimitReached
     from lira_jax.checkpoint import ConfigMismatchError
 
     try:
         summary = run(resolved, resume=args.resume, progress=not args.no_progress,
                       do_eval=not args.no_eval, do_report=not args.no_report, time_limit=args.time_limit)
-    except (RunExistsError, ConfigMismatchError, DeviceError) as e:
+    except (RunExistsError, ConfigMismatchError, DeviceError, EvalOnlyCheckpointError) as e:
         print(f"python -m lira_jax.sweep: error: {e}", file=sys.stderr)
         raise SystemExit(2)
     except TimeLimitReached as e:

@@ -496,6 +496,10 @@ class RunExistsError(RuntimeError):
     """A run directory already holds a checkpoint and --resume was not given."""
 
 
+class EvalOnlyCheckpointError(RuntimeError):
+    """An evaluation-only checkpoint (``checkpoint.slim``) was asked to train further."""
+
+
 class TimeLimitReached(Exception):
     """``run_group`` stopped at its wall-clock deadline after checkpointing; resume to continue."""
 
@@ -535,7 +539,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                                  "to continue it, or choose another --out directory")
         agents, buffers, saved_key, meta = ckpt.restore(latest, state.agents, state.buffers)
         if meta.get("extra", {}).get("eval_only") and latest < cfg.episodes:
-            raise RuntimeError(
+            raise EvalOnlyCheckpointError(
                 f"{run_dir}: its checkpoint (episode {latest}) is evaluation-only (checkpoint.slim: no buffers, no "
                 f"optimizer states); it cannot train on to episode {cfg.episodes}. Evaluate it with its own "
                 f"--episodes {latest}, or resume the full checkpoint it came from")

@@ -319,7 +319,7 @@ def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path, c
 
 
 def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_train(reference_run, tmp_path,
-                                                                                    cache_dir):
+                                                                                    cache_dir, capsys):
     """scripts/slim_run.py: the copy drops the buffers and optimizer states; --resume on it evaluates and
     reports without training, with the full run's test returns; asking it for more episodes is refused."""
     ref_out, _ = reference_run
@@ -337,8 +337,13 @@ def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_trai
             open(os.path.join(ref_out, "tail3", "main", "eval.json")) as g:
         assert json.load(f)["returns"] == json.load(g)["returns"]
     assert os.path.exists(os.path.join(out, "tail3", "summary.md"))
-    with pytest.raises(RuntimeError, match="evaluation-only"):
-        _sweep(out, "--resume", "--no-eval", "--no-report", episodes=EPISODES + 1)
+    from lira_jax import sweep
+
+    with pytest.raises(SystemExit) as e:  # a clear error and exit code 2, not a traceback
+        sweep.main(SMOKE_ARGS + ["--out", str(out), "--episodes", str(EPISODES + 1), "--resume", "--no-eval",
+                                 "--no-report"])
+    assert e.value.code == 2
+    assert "is evaluation-only" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("rel, ok", [(1e-9, True), (1e-3, False)])
