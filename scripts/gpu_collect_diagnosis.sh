@@ -8,10 +8,7 @@
 #   4. the planner alone at matmul precision highest vs default; GPU clocks/power logged throughout.
 # Results into $OUT: env.json, sweep_<threads>.jsonl, bench_episode.{json,md}, cpu.txt.
 set -u
-if [ ! -d /tmp/site/mujoco ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 O=${OUT:-/tmp/diag_out}; mkdir -p "$O"
 nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.max.sm,power.draw,temperature.gpu,utilization.gpu \

@@ -10,10 +10,7 @@
 # scripts/gpu_paper_session.sh as $RUN/rollout): pallas if its float32 policy step compiled, its executed actions
 # are within ACT_TOL (default 0.05) of xla's and its median step is at least 5 % faster; else xla.
 set -u
-if [ ! -d /tmp/site/mujoco ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
 O=/tmp/pallas_out; rm -rf "$O"; mkdir -p "$O"
 pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/pallas_check.tgz" -C "$O" .; fi; }
 nvidia-smi -L

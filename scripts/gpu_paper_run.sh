@@ -9,17 +9,9 @@
 set -u
 RUN=${RUN:-/tmp/runs/paper}
 LIMIT=${TIME_LIMIT:-520}
-if [ ! -d /tmp/site/mujoco ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz into $RUN
 # compiled programs survive between the commands of one held machine (each resume would recompile)
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-# SLIM=FILE.tgz (an evaluation-only copy from scripts/slim_run.py, carried with the tree): a fresh machine's $RUN
-# starts from it, so the command evaluates and reports a run that an earlier machine trained
-if [ -n "${SLIM:-}" ] && [ ! -f "$RUN/sweep.json" ]; then
-  mkdir -p "$RUN" && tar xzf "$SLIM" -C "$RUN" && echo "$RUN: unpacked from $SLIM" || exit 1
-fi
 nvidia-smi -L
 python3 -m lira_jax.sweep --preset paper --task tail3 --conditions nominal,full,proposal --out "$RUN" \
   --resume --time-limit "$LIMIT" --eval-reserve "${EVAL_RESERVE:-150}" --no-progress "$@" 2>&1 | grep -v -i warp | tail -30

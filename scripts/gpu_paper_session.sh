@@ -17,16 +17,10 @@ set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
 mkdir -p "$RUN"
-if [ ! -d /tmp/site/mujoco ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz into $RUN
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 O=/tmp/session_out  # packed into $OUT/rollout_choice.tgz (at most 8 files come back)
 [ "${REQUIRE:-}" = pallas ] && PALLAS=1
-if [ -n "${SLIM:-}" ] && [ ! -f "$RUN/sweep.json" ]; then  # an evaluation-only copy to evaluate (gpu_paper_run.sh)
-  tar xzf "$SLIM" -C "$RUN" && echo "$RUN: unpacked from $SLIM" || exit 1
-fi
 if [ ! -f "$RUN/rollout" ] && [ "${PALLAS:-0}" != 1 ]; then
   echo xla > "$RUN/rollout"
   echo "rollout: xla (pallas not tried; PALLAS=1 tries it)"

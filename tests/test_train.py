@@ -325,8 +325,15 @@ def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_trai
     ref_out, _ = reference_run
     out = tmp_path / "slim"
     r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "slim_run.py"), str(ref_out), str(out),
-                        "--tar", str(tmp_path / "slim.tgz")], capture_output=True, text=True)
+                        "--tar", str(tmp_path / "slim.txz")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+    import tarfile
+
+    with tarfile.open(tmp_path / "slim.txz") as t:  # xz, by the name; holds the copy
+        assert f"./tail3/main/checkpoints/{EPISODES}/state/_METADATA" in t.getnames()
+    bad = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "slim_run.py"), str(ref_out),
+                          str(tmp_path / "unused"), "--tar", str(tmp_path / "slim.zip")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "must end in one of .tgz" in bad.stderr, bad.stderr
     ck = os.path.join(out, "tail3", "main", "checkpoints", str(EPISODES))
     assert os.path.isdir(os.path.join(ck, "state")) and not os.path.exists(os.path.join(ck, "buffers"))
     main = os.path.join(out, "tail3", "main")

@@ -1,0 +1,17 @@
+# Sourced (`. scripts/gpu_env.sh`) by the GPU-machine scripts, from the repository root: installs the carried wheels
+# into /tmp/site once per held machine, sets PYTHONPATH, and, for the paper-run scripts, starts $RUN from an
+# evaluation-only copy when SLIM is given.
+#   WHEELS=DIR  where the wheels are (default .whl, filled by ../shared/device/fetch_wheels.sh). The sweep does not
+#               need pyopengl (3.1 MB; MuJoCo imports OpenGL only for EGL/OSMesa rendering), so a directory of the
+#               other wheels frees room in the device's 64-MiB carry, e.g. for an evaluation-only copy
+#               (docs/training.md, "Moving a run to another machine").
+#   SLIM=FILE   an evaluation-only copy (scripts/slim_run.py --tar, .tgz or .txz): unpacked into $RUN when $RUN has
+#               no sweep.json yet, so the command evaluates and reports a run that an earlier machine trained.
+if [ ! -d /tmp/site/mujoco ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "${WHEELS:-.whl}"/*.whl \
+    || exit 1
+fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+if [ -n "${SLIM:-}" ] && [ -n "${RUN:-}" ] && [ ! -f "$RUN/sweep.json" ]; then
+  mkdir -p "$RUN" && tar xf "$SLIM" -C "$RUN" && echo "$RUN: unpacked from $SLIM" || exit 1
+fi
