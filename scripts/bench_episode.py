@@ -125,7 +125,7 @@ def main():
         md.append(f"| {r['collect']} | {r['wait']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
                   f"{r['control_steps_per_s']:.0f} | "
                   f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
-                  f"{r.get('speedup_vs_1_agent', float('nan')):.1f} |")
+                  (f"{r['speedup_vs_1_agent']:.1f} |" if "speedup_vs_1_agent" in r else "– (no 1-agent row) |"))
     write_results(out, dict(info=info, rows=rows), md)
 
 

@@ -43,6 +43,7 @@ def load_runs(dirs):
     return runs
 
 
+TASKS = ("tail2", "tail3", "tail4")
 LAMBDA_ORDER_STEP = 0.05  # the least step of λ between neighbouring tasks that counts as "smaller" (claim 5)
 
 
@@ -62,6 +63,14 @@ def _fmt(m, h, digits=0):
     return f"{m:.{digits}f} ± {h:.{digits}f}"
 
 
+def _combine(res):
+    """The overall verdict of a claim checked per task: [(evidence, verdict)] -> holds on every task run, does not
+    hold on any, or partly."""
+    vs = [v for _, v in res]
+    return "holds" if all(v == "holds" for v in vs) else "does not hold" if all(v == "does not hold" for v in vs) \
+        else "partly"
+
+
 def claims(runs):
     """[(claim, evidence, verdict, rule)]"""
     out = []
@@ -71,35 +80,46 @@ def claims(runs):
         s = runs[task]["summary"]["stats"].get(cond, {}).get(dist)
         return (np.nan, np.nan) if s is None else s
 
+    per_task = ("; per task, overall: holds if it holds on every task run, does not hold if on none (not even "
+                "partly), else partly")
+    tested = [t for t in TASKS if t in runs and runs[t]["summary"].get("stats")]
+    trained = [t for t in TASKS if t in runs]
+
     # 1. Nominal degrades as the disturbance grows
-    if t3 and "nominal" in t3["summary"]["stats"]:
-        v = [stats("tail3", "nominal", d)[0] for d in ("nominal", "brownian3", "brownian6")]
+    res = []
+    for t in (t for t in tested if "nominal" in runs[t]["summary"]["stats"]):
+        v = [stats(t, "nominal", d)[0] for d in ("nominal", "brownian3", "brownian6")]
         drop = 1 - v[2] / v[0] if v[0] > 0 else np.nan
         verdict = "holds" if v[0] > v[1] > v[2] and drop > 0.2 else ("partly" if v[0] > v[2] else "does not hold")
-        out.append(("Nominal degrades as the disturbance grows",
-                    f"Tail3 Nominal test returns (robust mean over models): nominal {v[0]:.0f}, k=3 {v[1]:.0f}, "
-                    f"k=6 {v[2]:.0f} ({100 * drop:.0f} % lost at k=6)", verdict,
-                    "holds if strictly decreasing with > 20 % lost at k=6"))
+        res.append((f"{t.capitalize()} Nominal test returns (robust mean over models): nominal {v[0]:.0f}, "
+                    f"k=3 {v[1]:.0f}, k=6 {v[2]:.0f} ({100 * drop:.1f} % lost at k=6): {verdict}", verdict))
+    if res:
+        out.append(("Nominal degrades as the disturbance grows", "; ".join(e for e, _ in res), _combine(res),
+                    "holds if strictly decreasing with > 20 % lost at k=6" + per_task))
     # 2. Full keeps its performance but is conservative under the nominal noise
-    if t3 and "full" in t3["summary"]["stats"]:
-        f = [stats("tail3", "full", d)[0] for d in ("nominal", "brownian3", "brownian6")]
-        others = [stats("tail3", c, "nominal")[0] for c in ("nominal", "proposal") if c in t3["summary"]["stats"]]
+    res = []
+    for t in (t for t in tested if "full" in runs[t]["summary"]["stats"]):
+        st = runs[t]["summary"]["stats"]
+        f = [stats(t, "full", d)[0] for d in ("nominal", "brownian3", "brownian6")]
+        others = [stats(t, c, "nominal")[0] for c in ("nominal", "proposal") if c in st]
         keeps = abs(f[2] - f[0]) <= 0.2 * max(abs(f[0]), 1e-9) or abs(f[2] - f[0]) < 10
         conservative = all(f[0] < o for o in others)
         useful = f[0] > 0.25 * max(others) if others else False
         verdict = "holds" if keeps and conservative and useful else ("partly" if conservative else "does not hold")
-        fr = [r for r in t3["rows"] if r["condition"] == "full"]
+        fr = [r for r in runs[t]["rows"] if r["condition"] == "full"]
         last = max(r["episode"] for r in fr)
         tail = [r["score"] for r in fr if r["episode"] > 0.9 * last]
         peak = max(np.mean([r["score"] for r in fr if r["episode"] == e]) for e in range(1, last + 1))
+        res.append((f"{t.capitalize()} Full: nominal {f[0]:.0f}, k=3 {f[1]:.0f}, k=6 {f[2]:.0f}; the other "
+                    f"conditions' nominal scores {', '.join(f'{o:.0f}' for o in others)}. Full's training score "
+                    f"over the last 10 % of its {last} episodes averages {np.mean(tail):.0f} (seed-mean peak "
+                    f"{peak:.0f}): {verdict}", verdict))
+    if res:
         out.append(("Full keeps its performance but is conservative under the nominal noise",
-                    f"Tail3 Full: nominal {f[0]:.0f}, k=3 {f[1]:.0f}, k=6 {f[2]:.0f}; the other conditions' "
-                    f"nominal scores {', '.join(f'{o:.0f}' for o in others)}. Full's training score over the "
-                    f"last 10 % of its {last} episodes averages {np.mean(tail):.0f} (seed-mean peak "
-                    f"{peak:.0f})", verdict,
+                    "; ".join(e for e, _ in res), _combine(res),
                     "holds if Full's k=6 score is within 20 % of its nominal one, below the others' nominal "
                     "scores, and still more than a quarter of the best (a working but conservative policy); "
-                    "'partly' if only conservative"))
+                    "'partly' if only conservative" + per_task))
     # 3. Proposal has the best metric on all three tasks with the smallest spread
     best = []
     for task in ("tail2", "tail3", "tail4"):
@@ -122,14 +142,17 @@ def claims(runs):
         out.append(("Proposal has the best eq:metric on all three tasks, with the smallest spread", ev, verdict,
                     "holds if Proposal has the highest mean and the smallest half-width on every task"))
     # 4. The proposal's gap settles near ρ
-    if t3 and "proposal" in t3["curves"]:
-        x, m, _ = t3["curves"]["proposal"]["gap"]
+    res = []
+    for t in (t for t in trained if "proposal" in runs[t]["curves"]):
+        x, m, _ = runs[t]["curves"]["proposal"]["gap"]
         k = max(1, len(m) // 10)
         g = float(np.mean(m[-k:]))
         verdict = "holds" if abs(g - RHO) <= 0.5 * RHO else ("partly" if abs(g - RHO) <= RHO else "does not hold")
-        out.append(("Proposal's light-robust gap settles near ρ = 1.5",
-                    f"Tail3 Proposal: mean gap over the last {k} episodes {g:.2f} (seed mean); λ = "
-                    f"{t3['lam']['proposal']['mean']:.3f}", verdict, "holds if within ±50 % of ρ, partly within ±100 %"))
+        res.append((f"{t.capitalize()} Proposal: mean gap over the last {k} episodes {g:.2f} (seed mean); λ = "
+                    f"{runs[t]['lam']['proposal']['mean']:.3f}: {verdict}", verdict))
+    if res:
+        out.append(("Proposal's light-robust gap settles near ρ = 1.5", "; ".join(e for e, _ in res), _combine(res),
+                    "holds if within ±50 % of ρ, partly within ±100 %" + per_task))
     # 5. λ smaller for fewer tail joints
     lam = {t: runs[t]["lam"]["proposal"]["mean"] for t in ("tail2", "tail3", "tail4")
            if t in runs and "proposal" in runs[t]["lam"]}
@@ -150,14 +173,17 @@ def claims(runs):
                 f"holds if the final λ (seed mean over the last 10 % of episodes) grows by at least {step} from Tail2 "
                 "to Tail3 and from Tail3 to Tail4 (smaller steps, such as two λ saturated at 1, are no order)"))
     # 6. Early-learning curriculum: λ first rises then falls
-    if t3 and "proposal" in t3["curves"]:
-        x, m, _ = t3["curves"]["proposal"]["lambda"]
+    res = []
+    for t in (t for t in trained if "proposal" in runs[t]["curves"]):
+        x, m, _ = runs[t]["curves"]["proposal"]["lambda"]
         peak = int(np.argmax(m))
         fall = float(m[peak] - m[-1])
         verdict = "holds" if 0 < peak < len(m) - 1 and fall > 0.1 else "does not hold"
-        out.append(("Early-learning curriculum: λ first rises, then falls",
-                    f"Tail3 Proposal seed-mean λ: {m[0]:.2f} at episode 1, peak {m[peak]:.2f} at episode {x[peak]}, "
-                    f"{m[-1]:.2f} at episode {x[-1]}", verdict, "holds if the peak is interior and λ then falls by > 0.1"))
+        res.append((f"{t.capitalize()} Proposal seed-mean λ: {m[0]:.2f} at episode 1, peak {m[peak]:.2f} at episode "
+                    f"{x[peak]}, {m[-1]:.2f} at episode {x[-1]}: {verdict}", verdict))
+    if res:
+        out.append(("Early-learning curriculum: λ first rises, then falls", "; ".join(e for e, _ in res),
+                    _combine(res), "holds if the peak is interior and λ then falls by > 0.1" + per_task))
     out += ablation_claims(t3, stats)
     return out
 

@@ -1,0 +1,79 @@
+"""scripts/reproduction_report.py: the claim verdicts follow the rules printed next to them (issue 6)."""
+import importlib.util
+import os
+
+import numpy as np
+import pytest
+
+from lira_jax import report
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location("reproduction_report",
+                                               os.path.join(ROOT, "scripts", "reproduction_report.py"))
+rr = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(rr)
+
+DISTS = ("nominal", "brownian3", "brownian6")
+
+
+def _run(task, lam_curve, gap_curve, tests=None, seeds=3):
+    """A fake task run: Proposal and Full rows with the given seed-mean λ and gap curves, and optionally test
+    statistics {condition: (nominal, k=3, k=6)} (None: trained, not yet evaluated)."""
+    rows = []
+    for s in range(seeds):
+        for e, (lam, gap) in enumerate(zip(lam_curve, gap_curve), 1):
+            rows.append(dict(task=task, condition="proposal", seed=s, episode=e, score=10.0, gap=gap, dscale=0.5,
+                             **{"lambda": lam}))
+            rows.append(dict(task=task, condition="full", seed=s, episode=e, score=-5.0, gap=60.0, dscale=0.9,
+                             **{"lambda": 0.0}))
+    summary = {}
+    if tests:
+        summary = {"stats": {c: {d: (v, 5.0) for d, v in zip(DISTS, vals)} for c, vals in tests.items()},
+                   "metric_stats": {c: (-float(sum(vals)), 10.0) for c, vals in tests.items()}}
+    return dict(dir=task, rows=rows, evals=[], summary=summary, lam=report.lambda_table(rows),
+                curves=report.curves(rows), invocations=[])
+
+
+def _verdicts(runs):
+    return {name: verdict for name, _, verdict, _ in rr.claims(runs)}
+
+
+@pytest.mark.parametrize("vs, out", [(["holds", "holds"], "holds"), (["holds", "does not hold"], "partly"),
+                                     (["partly", "does not hold"], "partly"),
+                                     (["does not hold", "does not hold"], "does not hold")])
+def test_a_claim_checked_per_task_holds_only_on_every_task(vs, out):
+    assert rr._combine([("", v) for v in vs]) == out
+
+
+def test_claims_combine_the_tasks_and_skip_unevaluated_ones_for_the_test_claims():
+    flat, gap_ok, gap_far = [0.5] * 10, [1.6] * 10, [4.5] * 10
+    tests_degrade = {"nominal": (200, 150, 120), "full": (-2, -2, -4), "proposal": (150, 120, 100)}
+    tests_flat = {"nominal": (200, 199, 198), "full": (-2, -2, -4), "proposal": (150, 120, 100)}
+    runs = {"tail2": _run("tail2", flat, gap_ok, tests_degrade), "tail3": _run("tail3", flat, gap_far, tests_flat)}
+    v = _verdicts(runs)
+    assert v["Nominal degrades as the disturbance grows"] == "partly"  # holds on Tail2, not on Tail3 (1 % lost)
+    assert v["Proposal's light-robust gap settles near ρ = 1.5"] == "partly"  # 1.6 near 1.5; 4.5 is not
+    # the same Tail3 trained but not evaluated: the test-return claims rest on Tail2 alone, the curve claims on both
+    runs["tail3"] = _run("tail3", flat, gap_far, None)
+    v = _verdicts(runs)
+    assert v["Nominal degrades as the disturbance grows"] == "holds"
+    assert v["Proposal's light-robust gap settles near ρ = 1.5"] == "partly"
+    assert v["Proposal has the best eq:metric on all three tasks, with the smallest spread"].endswith(
+        "(only 1 of 3 tasks run)")
+
+
+@pytest.mark.parametrize("finals, verdict", [((0.45, 0.60, 0.70), "holds"), ((0.45, 0.48, 0.70), "does not hold"),
+                                             ((0.9999, 0.9999, None), "does not hold (tail4 not run)"),
+                                             ((0.40, 0.60, None), "not run")])
+def test_the_lambda_order_needs_a_real_step_between_neighbouring_tasks(finals, verdict):
+    runs = {t: _run(t, [0.5] * 9 + [f], [1.5] * 10) for t, f in zip(rr.TASKS, finals) if f is not None}
+    # the final λ is the mean over the last 10 % of episodes: the last of 10 here
+    assert _verdicts(runs)["λ is smaller for fewer tail joints (Tail2 < Tail3 < Tail4)"] == verdict
+
+
+def test_the_curriculum_claim_needs_an_interior_peak_and_a_fall():
+    rise_fall = list(np.linspace(0.5, 0.9, 5)) + list(np.linspace(0.85, 0.6, 5))
+    assert _verdicts({"tail3": _run("tail3", rise_fall, [1.5] * 10)})[
+        "Early-learning curriculum: λ first rises, then falls"] == "holds"
+    assert _verdicts({"tail3": _run("tail3", list(np.linspace(0.5, 1.0, 10)), [1.5] * 10)})[
+        "Early-learning curriculum: λ first rises, then falls"] == "does not hold"
