@@ -4,7 +4,7 @@
 #   WHEELS=DIR  where the wheels are (default .whl, filled by ../shared/device/fetch_wheels.sh). The sweep does not
 #               need pyopengl (3.1 MB; MuJoCo imports OpenGL only for EGL/OSMesa rendering), so a directory of the
 #               other wheels frees room in the device's 64-MiB carry, e.g. for an evaluation-only copy
-#               (docs/training.md, "Moving a run to another machine").
+#               (README, "On a GPU machine": the one-command evaluation of a copy).
 #   SLIM=FILE   an evaluation-only copy (scripts/slim_run.py --tar, .tgz or .txz): unpacked into $RUN when $RUN has
 #               no sweep.json yet, so the command evaluates and reports a run that an earlier machine trained.
 if [ ! -d /tmp/site/mujoco ]; then
