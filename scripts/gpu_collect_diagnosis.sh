@@ -8,7 +8,7 @@
 #   4. the planner alone at matmul precision highest vs default; GPU clocks/power logged throughout.
 # Results into $OUT: env.json, sweep_<threads>.jsonl, bench_episode.{json,md}, cpu.txt.
 set -u
-. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
+. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 O=${OUT:-/tmp/diag_out}; mkdir -p "$O"
 nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.max.sm,power.draw,temperature.gpu,utilization.gpu \

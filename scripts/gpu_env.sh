@@ -1,6 +1,6 @@
-# Sourced (`. scripts/gpu_env.sh`) by the GPU-machine scripts, from the repository root: installs the carried wheels
-# into /tmp/site once per held machine, sets PYTHONPATH, and, for the paper-run scripts, starts $RUN from an
-# evaluation-only copy when SLIM is given.
+# Sourced (`. scripts/gpu_env.sh || exit 1`) by the GPU-machine scripts, from the repository root: installs the carried
+# wheels into /tmp/site once per held machine, sets PYTHONPATH, and, when both SLIM and RUN are set (the paper-run
+# scripts set RUN), starts $RUN from an evaluation-only copy.
 #   WHEELS=DIR  where the wheels are (default .whl, filled by ../shared/device/fetch_wheels.sh). The sweep does not
 #               need pyopengl (3.1 MB; MuJoCo imports OpenGL only for EGL/OSMesa rendering), so a directory of the
 #               other wheels frees room in the device's 64-MiB carry, e.g. for an evaluation-only copy

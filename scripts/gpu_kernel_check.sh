@@ -14,7 +14,7 @@
 # bench_kernel_gpu.{json,md}, bp_<rollout or precision>.{json,md}, act_<rollout or precision>.npz, profile_policy_gpu.{jsonl,md},
 # bench_replay_gpu.{json,md}, bench_episode_<rollout>.{json,md}.
 set -u
-. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
+. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
 O=/tmp/kernel_out; rm -rf "$O"; mkdir -p "$O"  # nothing stale from an earlier call
 pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/kernel_check.tgz" -C "$O" .; fi; }  # after every step
 nvidia-smi -L

@@ -10,7 +10,7 @@
 # scripts/gpu_paper_session.sh as $RUN/rollout): pallas if its float32 policy step compiled, its executed actions
 # are within ACT_TOL (default 0.05) of xla's and its median step is at least 5 % faster; else xla.
 set -u
-. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
+. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH
 O=/tmp/pallas_out; rm -rf "$O"; mkdir -p "$O"
 pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/pallas_check.tgz" -C "$O" .; fi; }
 nvidia-smi -L

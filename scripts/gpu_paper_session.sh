@@ -10,14 +10,14 @@
 # the call that completes the run also writes $OUT/gap_decomposition_gpu.{json,md} from its checkpoints.
 # Without PALLAS=1 (or REQUIRE=pallas) it writes xla at once and spends no GPU time on the comparison: on an H200
 # the pallas policy step of 36 agents was 2x slower than xla's (8.2 vs 4.0 ms, results/pallas_check_h200/).
-# SLIM=FILE.tgz: start $RUN from an evaluation-only copy (scripts/slim_run.py) and evaluate it.
+# SLIM=FILE.tgz or .txz: start $RUN from an evaluation-only copy (scripts/slim_run.py) and evaluate it.
 # REQUIRE=pallas: start the run only if pallas was chosen; otherwise exit with code 3 right after the choice (so
 # that the same command can go on with other work, e.g. `...; [ $? = 3 ] && bash scripts/gpu_paper_run.sh ...`).
 set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
 mkdir -p "$RUN"
-. scripts/gpu_env.sh  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz into $RUN
+. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz into $RUN
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 O=/tmp/session_out  # packed into $OUT/rollout_choice.tgz (at most 8 files come back)
 [ "${REQUIRE:-}" = pallas ] && PALLAS=1

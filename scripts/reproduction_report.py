@@ -91,8 +91,9 @@ def claims(runs):
         v = [stats(t, "nominal", d)[0] for d in ("nominal", "brownian3", "brownian6")]
         drop = 1 - v[2] / v[0] if v[0] > 0 else np.nan
         verdict = "holds" if v[0] > v[1] > v[2] and drop > 0.2 else ("partly" if v[0] > v[2] else "does not hold")
+        lost = f"{100 * drop:.1f} %" if np.isfinite(drop) else "n/a (nominal score ≤ 0)"
         res.append((f"{t.capitalize()} Nominal test returns (robust mean over models): nominal {v[0]:.0f}, "
-                    f"k=3 {v[1]:.0f}, k=6 {v[2]:.0f} ({100 * drop:.1f} % lost at k=6): {verdict}", verdict))
+                    f"k=3 {v[1]:.0f}, k=6 {v[2]:.0f} ({lost} lost at k=6): {verdict}", verdict))
     if res:
         out.append(("Nominal degrades as the disturbance grows", "; ".join(e for e, _ in res), _combine(res),
                     "holds if strictly decreasing with > 20 % lost at k=6" + per_task))
@@ -102,14 +103,16 @@ def claims(runs):
         st = runs[t]["summary"]["stats"]
         f = [stats(t, "full", d)[0] for d in ("nominal", "brownian3", "brownian6")]
         others = [stats(t, c, "nominal")[0] for c in ("nominal", "proposal") if c in st]
+        fr = [r for r in runs[t]["rows"] if r["condition"] == "full"]
+        if not others or not fr:  # nothing to call it conservative against, or no training rows (a partial merge)
+            continue
         keeps = abs(f[2] - f[0]) <= 0.2 * max(abs(f[0]), 1e-9) or abs(f[2] - f[0]) < 10
         conservative = all(f[0] < o for o in others)
         useful = f[0] > 0.25 * max(others) if others else False
         verdict = "holds" if keeps and conservative and useful else ("partly" if conservative else "does not hold")
-        fr = [r for r in runs[t]["rows"] if r["condition"] == "full"]
         last = max(r["episode"] for r in fr)
         tail = [r["score"] for r in fr if r["episode"] > 0.9 * last]
-        peak = max(np.mean([r["score"] for r in fr if r["episode"] == e]) for e in range(1, last + 1))
+        peak = max(np.mean([r["score"] for r in fr if r["episode"] == e]) for e in {r["episode"] for r in fr})
         res.append((f"{t.capitalize()} Full: nominal {f[0]:.0f}, k=3 {f[1]:.0f}, k=6 {f[2]:.0f}; the other "
                     f"conditions' nominal scores {', '.join(f'{o:.0f}' for o in others)}. Full's training score "
                     f"over the last 10 % of its {last} episodes averages {np.mean(tail):.0f} (seed-mean peak "

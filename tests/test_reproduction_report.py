@@ -48,10 +48,14 @@ def test_a_claim_checked_per_task_holds_only_on_every_task(vs, out):
 def test_claims_combine_the_tasks_and_skip_unevaluated_ones_for_the_test_claims():
     flat, gap_ok, gap_far = [0.5] * 10, [1.6] * 10, [4.5] * 10
     tests_degrade = {"nominal": (200, 150, 120), "full": (-2, -2, -4), "proposal": (150, 120, 100)}
-    tests_flat = {"nominal": (200, 199, 198), "full": (-2, -2, -4), "proposal": (150, 120, 100)}
+    tests_flat = {"nominal": (200, 205, 210), "full": (-2, -2, -4), "proposal": (150, 120, 100)}
     runs = {"tail2": _run("tail2", flat, gap_ok, tests_degrade), "tail3": _run("tail3", flat, gap_far, tests_flat)}
+    ev = {name: evidence for name, evidence, _, _ in rr.claims(runs)}
     v = _verdicts(runs)
-    assert v["Nominal degrades as the disturbance grows"] == "partly"  # holds on Tail2, not on Tail3 (1 % lost)
+    assert v["Nominal degrades as the disturbance grows"] == "partly"  # holds on Tail2, not at all on Tail3
+    assert "Tail2 Nominal" in ev["Nominal degrades as the disturbance grows"] and \
+        "Tail3 Nominal" in ev["Nominal degrades as the disturbance grows"]
+    assert _verdicts({"tail3": runs["tail3"]})["Nominal degrades as the disturbance grows"] == "does not hold"
     assert v["Proposal's light-robust gap settles near ρ = 1.5"] == "partly"  # 1.6 near 1.5; 4.5 is not
     # the same Tail3 trained but not evaluated: the test-return claims rest on Tail2 alone, the curve claims on both
     runs["tail3"] = _run("tail3", flat, gap_far, None)

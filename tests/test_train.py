@@ -329,7 +329,7 @@ def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_trai
     assert r.returncode == 0, r.stderr
     import tarfile
 
-    with tarfile.open(tmp_path / "slim.txz") as t:  # xz, by the name; holds the copy
+    with tarfile.open(tmp_path / "slim.txz", "r:xz") as t:  # xz, by the name; holds the copy
         assert f"./tail3/main/checkpoints/{EPISODES}/state/_METADATA" in t.getnames()
     bad = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "slim_run.py"), str(ref_out),
                           str(tmp_path / "unused"), "--tar", str(tmp_path / "slim.zip")], capture_output=True, text=True)
