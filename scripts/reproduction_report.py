@@ -71,6 +71,15 @@ def _combine(res):
         else "partly"
 
 
+PER_TASK_RULE = ("; per task, overall: holds if it holds on every task run, does not hold if on none (not even "
+                 "partly), else partly")
+
+
+def _per_task_claim(name, res, rule):
+    """[(claim, evidence, verdict, rule)] of a claim checked per task (``res``: [(evidence, verdict)]; none: [])."""
+    return [(name, "; ".join(e for e, _ in res), _combine(res), rule + PER_TASK_RULE)] if res else []
+
+
 def claims(runs):
     """[(claim, evidence, verdict, rule)]"""
     out = []
@@ -80,8 +89,6 @@ def claims(runs):
         s = runs[task]["summary"]["stats"].get(cond, {}).get(dist)
         return (np.nan, np.nan) if s is None else s
 
-    per_task = ("; per task, overall: holds if it holds on every task run, does not hold if on none (not even "
-                "partly), else partly")
     tested = [t for t in TASKS if t in runs and runs[t]["summary"].get("stats")]
     trained = [t for t in TASKS if t in runs]
 
@@ -94,9 +101,8 @@ def claims(runs):
         lost = f"{100 * drop:.1f} %" if np.isfinite(drop) else "n/a (nominal score ≤ 0)"
         res.append((f"{t.capitalize()} Nominal test returns (robust mean over models): nominal {v[0]:.0f}, "
                     f"k=3 {v[1]:.0f}, k=6 {v[2]:.0f} ({lost} lost at k=6): {verdict}", verdict))
-    if res:
-        out.append(("Nominal degrades as the disturbance grows", "; ".join(e for e, _ in res), _combine(res),
-                    "holds if strictly decreasing with > 20 % lost at k=6" + per_task))
+    out += _per_task_claim("Nominal degrades as the disturbance grows", res,
+                           "holds if strictly decreasing with > 20 % lost at k=6")
     # 2. Full keeps its performance but is conservative under the nominal noise
     res = []
     for t in (t for t in tested if "full" in runs[t]["summary"]["stats"]):
@@ -108,24 +114,22 @@ def claims(runs):
             continue
         keeps = abs(f[2] - f[0]) <= 0.2 * max(abs(f[0]), 1e-9) or abs(f[2] - f[0]) < 10
         conservative = all(f[0] < o for o in others)
-        useful = f[0] > 0.25 * max(others) if others else False
+        useful = f[0] > 0.25 * max(others)
         verdict = "holds" if keeps and conservative and useful else ("partly" if conservative else "does not hold")
         last = max(r["episode"] for r in fr)
         tail = [r["score"] for r in fr if r["episode"] > 0.9 * last]
-        peak = max(np.mean([r["score"] for r in fr if r["episode"] == e]) for e in {r["episode"] for r in fr})
+        peak = float(np.nanmax(runs[t]["curves"]["full"]["score"][1]))  # the seed-mean training score per episode
         res.append((f"{t.capitalize()} Full: nominal {f[0]:.0f}, k=3 {f[1]:.0f}, k=6 {f[2]:.0f}; the other "
                     f"conditions' nominal scores {', '.join(f'{o:.0f}' for o in others)}. Full's training score "
                     f"over the last 10 % of its {last} episodes averages {np.mean(tail):.0f} (seed-mean peak "
                     f"{peak:.0f}): {verdict}", verdict))
-    if res:
-        out.append(("Full keeps its performance but is conservative under the nominal noise",
-                    "; ".join(e for e, _ in res), _combine(res),
-                    "holds if Full's k=6 score is within 20 % of its nominal one, below the others' nominal "
-                    "scores, and still more than a quarter of the best (a working but conservative policy); "
-                    "'partly' if only conservative" + per_task))
+    out += _per_task_claim("Full keeps its performance but is conservative under the nominal noise", res,
+                           "holds if Full's k=6 score is within 20 % of its nominal one, below the others' nominal "
+                           "scores, and still more than a quarter of the best (a working but conservative policy); "
+                           "'partly' if only conservative")
     # 3. Proposal has the best metric on all three tasks with the smallest spread
     best = []
-    for task in ("tail2", "tail3", "tail4"):
+    for task in TASKS:
         r = runs.get(task)
         if not r or "metric_stats" not in r["summary"]:
             continue
@@ -153,13 +157,12 @@ def claims(runs):
         verdict = "holds" if abs(g - RHO) <= 0.5 * RHO else ("partly" if abs(g - RHO) <= RHO else "does not hold")
         res.append((f"{t.capitalize()} Proposal: mean gap over the last {k} episodes {g:.2f} (seed mean); λ = "
                     f"{runs[t]['lam']['proposal']['mean']:.3f}: {verdict}", verdict))
-    if res:
-        out.append(("Proposal's light-robust gap settles near ρ = 1.5", "; ".join(e for e, _ in res), _combine(res),
-                    "holds if within ±50 % of ρ, partly within ±100 %" + per_task))
+    out += _per_task_claim("Proposal's light-robust gap settles near ρ = 1.5", res,
+                           "holds if within ±50 % of ρ, partly within ±100 %")
     # 5. λ smaller for fewer tail joints
-    lam = {t: runs[t]["lam"]["proposal"]["mean"] for t in ("tail2", "tail3", "tail4")
+    lam = {t: runs[t]["lam"]["proposal"]["mean"] for t in TASKS
            if t in runs and "proposal" in runs[t]["lam"]}
-    order = [t for t in ("tail2", "tail3", "tail4") if t in lam]
+    order = [t for t in TASKS if t in lam]
     step = LAMBDA_ORDER_STEP
     broken = any(lam[b] - lam[a] < step for a, b in zip(order, order[1:]) if (a, b) != ("tail2", "tail4"))
     if len(lam) == 3:
@@ -167,7 +170,7 @@ def claims(runs):
             else "does not hold"
         ev = ", ".join(f"{t} {v:.3f}" for t, v in lam.items())
     elif broken:  # two neighbouring tasks already out of order: the third cannot mend it
-        missing = [t for t in ("tail2", "tail3", "tail4") if t not in lam]
+        missing = [t for t in TASKS if t not in lam]
         verdict = f"does not hold ({', '.join(missing)} not run)"
         ev = ", ".join(f"{t} {lam[t]:.3f}" for t in order)
     else:
@@ -184,9 +187,8 @@ def claims(runs):
         verdict = "holds" if 0 < peak < len(m) - 1 and fall > 0.1 else "does not hold"
         res.append((f"{t.capitalize()} Proposal seed-mean λ: {m[0]:.2f} at episode 1, peak {m[peak]:.2f} at episode "
                     f"{x[peak]}, {m[-1]:.2f} at episode {x[-1]}: {verdict}", verdict))
-    if res:
-        out.append(("Early-learning curriculum: λ first rises, then falls", "; ".join(e for e, _ in res),
-                    _combine(res), "holds if the peak is interior and λ then falls by > 0.1" + per_task))
+    out += _per_task_claim("Early-learning curriculum: λ first rises, then falls", res,
+                           "holds if the peak is interior and λ then falls by > 0.1")
     out += ablation_claims(t3, stats)
     return out
 
@@ -285,10 +287,10 @@ def write(runs, out_path, notes_path):
              "(docs/deviations.md), so only the orderings and the qualitative behaviour carry over.", ""]
     lines += ["Runs: " + ", ".join(f"`{r['dir']}` ({t})" for t, r in runs.items()), ""]
     lines += ["## Table \"performance\" (eq:metric)", "", "| condition | " + " | ".join(
-        f"{t} paper | {t} ours" for t in ("tail2", "tail3", "tail4")) + " |", "|---|" + "---|---|" * 3]
+        f"{t} paper | {t} ours" for t in TASKS) + " |", "|---|" + "---|---|" * 3]
     for c in ("nominal", "full", "proposal"):
         cells = []
-        for t in ("tail2", "tail3", "tail4"):
+        for t in TASKS:
             p = PAPER_PERF[c][t]
             cells.append(_fmt(*p))
             r = runs.get(t)
@@ -296,7 +298,7 @@ def write(runs, out_path, notes_path):
             cells.append(_fmt(*ms) if ms else ("trained, not yet evaluated" if r else "not run"))
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     lines += ["", "## Table \"balance\" (final λ of Proposal)", "", "| task | paper | ours |", "|---|---|---|"]
-    for t in ("tail2", "tail3", "tail4"):
+    for t in TASKS:
         r = runs.get(t)
         ours = r["lam"].get("proposal") if r else None
         lines.append(f"| {t} | {PAPER_LAMBDA[t][0]:.3f} ± {PAPER_LAMBDA[t][1]:.3f} | "
