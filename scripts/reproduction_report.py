@@ -90,7 +90,8 @@ def claims(runs):
         return (np.nan, np.nan) if s is None else s
 
     tested = [t for t in TASKS if t in runs and runs[t]["summary"].get("stats")]
-    trained = [t for t in TASKS if t in runs]
+    # the curve claims (4, 6) use trained-only tasks too
+    with_proposal = [t for t in TASKS if t in runs and "proposal" in runs[t]["curves"]]
 
     # 1. Nominal degrades as the disturbance grows
     res = []
@@ -150,7 +151,7 @@ def claims(runs):
                     "holds if Proposal has the highest mean and the smallest half-width on every task"))
     # 4. The proposal's gap settles near ρ
     res = []
-    for t in (t for t in trained if "proposal" in runs[t]["curves"]):
+    for t in with_proposal:
         x, m, _ = runs[t]["curves"]["proposal"]["gap"]
         k = max(1, len(m) // 10)
         g = float(np.mean(m[-k:]))
@@ -180,7 +181,7 @@ def claims(runs):
                 "to Tail3 and from Tail3 to Tail4 (smaller steps, such as two λ saturated at 1, are no order)"))
     # 6. Early-learning curriculum: λ first rises then falls
     res = []
-    for t in (t for t in trained if "proposal" in runs[t]["curves"]):
+    for t in with_proposal:
         x, m, _ = runs[t]["curves"]["proposal"]["lambda"]
         peak = int(np.argmax(m))
         fall = float(m[peak] - m[-1])
