@@ -9,7 +9,7 @@
 set -u
 RUN=${RUN:-/tmp/runs/paper}
 LIMIT=${TIME_LIMIT:-520}
-. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz into $RUN
+. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz or .txz into $RUN
 # compiled programs survive between the commands of one held machine (each resume would recompile)
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 nvidia-smi -L

@@ -17,7 +17,7 @@ set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
 mkdir -p "$RUN"
-. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz into $RUN
+. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine (WHEELS=dir), PYTHONPATH; SLIM=copy.tgz or .txz into $RUN
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 O=/tmp/session_out  # packed into $OUT/rollout_choice.tgz (at most 8 files come back)
 [ "${REQUIRE:-}" = pallas ] && PALLAS=1
