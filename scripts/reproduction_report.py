@@ -28,19 +28,30 @@ RHO = 1.5
 
 
 def load_runs(dirs):
+    """{task: run} from run directories. Directories of the same task are merged (a group split into
+    per-condition runs, e.g. Tail4 Proposal on one machine and Tail4 Nominal on the next: every agent's
+    random numbers come from its own label, so the merge equals the group run)."""
     from lira_jax import report
 
-    runs = {}
+    raw = {}
     for d in dirs:
         rows, evals = report.load(d)
         if not rows:
             continue
-        task = rows[0]["task"]
-        # a run trained but not yet evaluated (its machine was taken back first) has no eval records
-        runs[task] = dict(dir=d, rows=rows, evals=evals, summary=report.eval_summary(evals) or {},
-                          lam=report.lambda_table(rows), curves=report.curves(rows),
-                          invocations=_invocations(d))
-    return runs
+        r = raw.setdefault(rows[0]["task"], dict(dirs=[], rows=[], evals=[], invocations=[]))
+        clash = {x["condition"] for x in rows} & {x["condition"] for x in r["rows"]}
+        if clash:
+            raise SystemExit(f"{d}: condition(s) {sorted(clash)} of task {rows[0]['task']} already come from "
+                             f"{', '.join(r['dirs'])}; pass each condition's run once")
+        r["dirs"].append(d)
+        r["rows"] += rows
+        r["evals"] += evals
+        r["invocations"] += _invocations(d)
+    # a run trained but not yet evaluated (its machine was taken back first) has no eval records
+    return {task: dict(dir=", ".join(r["dirs"]), rows=r["rows"], evals=r["evals"],
+                       summary=report.eval_summary(r["evals"]) or {}, lam=report.lambda_table(r["rows"]),
+                       curves=report.curves(r["rows"]), invocations=r["invocations"])
+            for task, r in raw.items()}
 
 
 TASKS = ("tail2", "tail3", "tail4")
@@ -48,14 +59,19 @@ LAMBDA_ORDER_STEP = 0.05  # the least step of λ between neighbouring tasks that
 
 
 def _invocations(task_dir):
-    """Every group's invocations.jsonl rows (wall time and device of each command that trained it)."""
+    """Every group's invocations.jsonl rows (wall time and device of each command that trained it), each marked
+    with its group (``task_dir/name``), whether the group has been evaluated and how many agents it trains."""
+    from lira_jax import report
     from lira_jax.train import read_jsonl
 
     rows = []
     for g in sorted(os.listdir(task_dir)):
         path = os.path.join(task_dir, g, "invocations.jsonl")
         if os.path.exists(path):
-            rows += [dict(r, group=g) for r in read_jsonl(path)]
+            evaluated = os.path.exists(os.path.join(task_dir, g, "eval.json"))
+            agents = len({(x["condition"], x["seed"]) for x in report.load(os.path.join(task_dir, g))[0]})
+            rows += [dict(r, group=os.path.join(task_dir, g), evaluated=evaluated, agents=agents)
+                     for r in read_jsonl(path)]
     return rows
 
 
@@ -329,10 +345,13 @@ def write(runs, out_path, notes_path):
             lines.append(f"| {t} | {tm.get('device')} | {tm.get('agents')} | {eps} | {tm.get('train_wall_s', 0):.0f} | "
                          f"{tm.get('eval_wall_s', 0):.0f} |")
             total += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
-        if not r["evals"]:  # trained only: the wall time from the commands that trained it
-            wall = sum(x["wall_s"] for x in r["invocations"])
-            devices = ", ".join(sorted({x["device"] for x in r["invocations"]}))
-            agents = len({(x["condition"], x["seed"]) for x in r["rows"]})
+        # conditions trained only (their machine was taken back before the evaluation): the wall time from the
+        # commands that trained them
+        inv = [x for x in r["invocations"] if not x["evaluated"]]
+        if inv:
+            wall = sum(x["wall_s"] for x in inv)
+            devices = ", ".join(sorted({x["device"] for x in inv}))
+            agents = sum({x["group"]: x["agents"] for x in inv}.values())
             lines.append(f"| {t} | {devices} | {agents} | {eps} | {wall:.0f} | not yet evaluated |")
             total += wall
     lines += ["", f"Total: {total:.0f} s of GPU time in these runs.", ""]

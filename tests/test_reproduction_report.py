@@ -81,3 +81,33 @@ def test_the_curriculum_claim_needs_an_interior_peak_and_a_fall():
         "Early-learning curriculum: λ first rises, then falls"] == "holds"
     assert _verdicts({"tail3": _run("tail3", list(np.linspace(0.5, 1.0, 10)), [1.5] * 10)})[
         "Early-learning curriculum: λ first rises, then falls"] == "does not hold"
+
+
+def _write_group(path, task, condition, seeds=2, episodes=3):
+    import json
+
+    os.makedirs(path)
+    with open(os.path.join(path, "metrics.jsonl"), "w") as f:
+        for s in range(seeds):
+            for e in range(1, episodes + 1):
+                f.write(json.dumps(dict(task=task, condition=condition, seed=s, episode=e, score=1.0, gap=1.5,
+                                        dscale=0.5, **{"lambda": 0.6})) + "\n")
+
+
+def test_per_condition_runs_of_one_task_merge_and_a_repeated_condition_is_refused(tmp_path):
+    _write_group(str(tmp_path / "tail4p" / "tail4" / "main"), "tail4", "proposal")
+    _write_group(str(tmp_path / "tail4n" / "tail4" / "main"), "tail4", "nominal")
+    _write_group(str(tmp_path / "tail3" / "main"), "tail3", "proposal")
+    dirs = [str(tmp_path / "tail4p" / "tail4"), str(tmp_path / "tail4n" / "tail4"), str(tmp_path / "tail3")]
+    runs = rr.load_runs(dirs)
+    assert list(runs) == ["tail4", "tail3"]
+    assert {r["condition"] for r in runs["tail4"]["rows"]} == {"nominal", "proposal"}
+    assert len(runs["tail4"]["rows"]) == 12 and set(runs["tail4"]["curves"]) == {"nominal", "proposal"}
+    assert runs["tail4"]["dir"] == ", ".join(dirs[:2])
+    # trained, not evaluated: the compute table takes its wall time from the commands that trained it
+    with open(tmp_path / "tail4n" / "tail4" / "main" / "invocations.jsonl", "w") as f:
+        f.write('{"wall_s": 700.0, "device": "NVIDIA H200", "platform": "gpu", "time": "2026-12-20T14:00:00"}\n')
+    out = rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))
+    assert "| tail4 | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in open(out).read()
+    with pytest.raises(SystemExit, match=r"\['proposal'\] of task tail4 already come from"):
+        rr.load_runs(dirs[:1] + dirs[:1])
