@@ -16,9 +16,11 @@ train further.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 from typing import Optional
 
@@ -91,13 +93,39 @@ def config_record(parts: dict, exclude: Optional[dict] = None) -> tuple[dict, di
 _MISSING = "<missing>"
 
 
+ITEMS = ("state", "buffers", "meta")  # the items of every checkpoint
+
+
+class _DropReadOnlyNotices(logging.Filter):
+    """orbax logs two warnings whenever a manager is opened read-only, as ours are on purpose (to read a
+    checkpoint's config, or to slim one): they say nothing is wrong, so they are dropped."""
+
+    def filter(self, record):
+        msg = record.getMessage()
+        return not (msg.startswith("Given directory is read only")
+                    or msg.startswith("CheckpointManagerOptions.read_only=True"))
+
+
+@contextlib.contextmanager
+def _read_only_manager(directory: str):
+    """An orbax CheckpointManager of ``directory`` (state, buffers, meta) that can only read."""
+    log, quiet = logging.getLogger("absl"), _DropReadOnlyNotices()
+    log.addFilter(quiet)
+    try:
+        with ocp.CheckpointManager(directory, item_names=ITEMS,
+                                   options=ocp.CheckpointManagerOptions(read_only=True, create=False,
+                                                                        save_interval_steps=0)) as mgr:
+            yield mgr
+    finally:
+        log.removeFilter(quiet)
+
+
 def saved_config(directory: str) -> Optional[dict]:
     """The configuration recorded in the latest checkpoint of ``directory`` (None if it holds none)."""
     directory = os.path.abspath(os.fspath(directory))
     if not os.path.isdir(directory):
         return None
-    with ocp.CheckpointManager(directory, item_names=("state", "buffers", "meta"),
-                               options=ocp.CheckpointManagerOptions(read_only=True, create=False)) as mgr:
+    with _read_only_manager(directory) as mgr:
         step = mgr.latest_step()
         if step is None:
             return None
@@ -191,7 +219,7 @@ class RunCheckpointer:
             directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                  enable_async_checkpointing=async_save),
-            item_names=("state", "buffers", "meta"))
+            item_names=ITEMS)
 
     def latest_episode(self) -> Optional[int]:
         return self._mgr.latest_step()
@@ -260,9 +288,7 @@ def slim(src: str, dst: str, episode: Optional[int] = None) -> int:
     src, dst = os.path.abspath(os.fspath(src)), os.path.abspath(os.fspath(dst))
     if os.path.exists(dst) and os.listdir(dst):
         raise FileExistsError(f"{dst} is not empty: slim writes a new checkpoint directory")
-    items = ("state", "buffers", "meta")
-    with ocp.CheckpointManager(src, item_names=items,
-                               options=ocp.CheckpointManagerOptions(read_only=True, create=False)) as mgr:
+    with _read_only_manager(src) as mgr:
         episode = mgr.latest_step() if episode is None else int(episode)
         if episode is None or episode not in mgr.all_steps():
             raise FileNotFoundError(f"no checkpoint {'' if episode is None else episode} in {src} "
@@ -276,7 +302,7 @@ def slim(src: str, dst: str, episode: Optional[int] = None) -> int:
             node = node.get(k, {})
         node.pop(path[-1], None)
     meta["extra"] = {**dict(meta.get("extra") or {}), "eval_only": True}
-    with ocp.CheckpointManager(dst, item_names=items,
+    with ocp.CheckpointManager(dst, item_names=ITEMS,
                                options=ocp.CheckpointManagerOptions(create=True,
                                                                     enable_async_checkpointing=False)) as mgr:
         mgr.save(episode, args=ocp.args.Composite(state=ocp.args.StandardSave(state),

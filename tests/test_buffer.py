@@ -195,3 +195,20 @@ def test_quadruped_checkpoint_record_tolerates_a_new_host_field_at_its_default(t
     flipped, flipped_defaults = H.checkpoint_record(dataclasses.replace(cfg, **{field: not getattr(cfg, field)}))
     with pytest.raises(ConfigMismatchError, match=field):
         RunCheckpointer(tmp_path / "ck", flipped, defaults=flipped_defaults).check_config(1)
+
+
+def test_reading_a_checkpoints_config_or_slimming_it_logs_no_read_only_notices(tmp_path, caplog):
+    """saved_config and slim open orbax read-only on purpose; orbax's two warnings about it are dropped (and
+    only while they read: the filter is removed afterwards)."""
+    import logging
+
+    from lira_jax.checkpoint import RunCheckpointer, saved_config, slim
+
+    ck = RunCheckpointer(tmp_path / "ck", {"run": 1}, async_save=False)
+    ck.save(3, {"w": jnp.ones(2)}, B.init(2, {"x": jnp.zeros(1)}), jax.random.key(0), [])
+    ck.close()
+    with caplog.at_level(logging.INFO):
+        assert saved_config(tmp_path / "ck") == {"run": 1}
+        assert slim(tmp_path / "ck", tmp_path / "slim") == 3
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING and r.name == "absl"]
+    assert not logging.getLogger("absl").filters
