@@ -30,7 +30,8 @@ RHO = 1.5
 def load_runs(dirs):
     """{task: run} from run directories. Directories of the same task are merged (a group split into
     per-condition runs, e.g. Tail4 Proposal on one machine and Tail4 Nominal on the next: every agent's
-    random numbers come from its own label, so the merge equals the group run)."""
+    random numbers come from its own label, so the merge is the group run to float rounding, docs/training.md
+    §3)."""
     from lira_jax import report
 
     raw = {}
