@@ -29,19 +29,29 @@ def _read_jsonl(path):
     return read_jsonl(path)
 
 
-def load(run_dir: str):
-    """(metrics rows, eval records) of every group directory below ``run_dir`` (searched recursively, so
-    a directory holding the outputs of several hosts' seed ranges is merged)."""
-    rows, evals = [], []
+def groups(run_dir: str):
+    """Yield ``(group_dir, metrics rows, eval record or None)`` for every group directory below ``run_dir``
+    (searched recursively, in sorted order; checkpoints and tensorboard directories are skipped)."""
     for root, dirs, files in sorted(os.walk(run_dir)):
         dirs[:] = sorted(d for d in dirs if d not in ("checkpoints", "tensorboard"))
         if "metrics.jsonl" not in files and "metrics.jsonl.gz" not in files:
             continue
-        rows += _read_jsonl(os.path.join(root, "metrics.jsonl"))
         ep = os.path.join(root, "eval.json")
+        ev = None
         if os.path.exists(ep):
             with open(ep) as f:
-                evals.append(json.load(f))
+                ev = json.load(f)
+        yield root, _read_jsonl(os.path.join(root, "metrics.jsonl")), ev
+
+
+def load(run_dir: str):
+    """(metrics rows, eval records) of every group directory below ``run_dir`` (searched recursively, so
+    a directory holding the outputs of several hosts' seed ranges is merged)."""
+    rows, evals = [], []
+    for _, r, ev in groups(run_dir):
+        rows += r
+        if ev is not None:
+            evals.append(ev)
     return rows, evals
 
 

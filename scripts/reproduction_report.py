@@ -61,18 +61,16 @@ LAMBDA_ORDER_STEP = 0.05  # the least step of λ between neighbouring tasks that
 
 def _invocations(task_dir):
     """Every group's invocations.jsonl rows (wall time and device of each command that trained it), each marked
-    with its group (``task_dir/name``), whether the group has been evaluated and how many agents it trains."""
+    with its group directory, whether the group has been evaluated and how many agents it trains."""
     from lira_jax import report
     from lira_jax.train import read_jsonl
 
     rows = []
-    for g in sorted(os.listdir(task_dir)):
-        path = os.path.join(task_dir, g, "invocations.jsonl")
+    for g, metrics, ev in report.groups(task_dir):
+        path = os.path.join(g, "invocations.jsonl")
         if os.path.exists(path):
-            evaluated = os.path.exists(os.path.join(task_dir, g, "eval.json"))
-            agents = len({(x["condition"], x["seed"]) for x in report.load(os.path.join(task_dir, g))[0]})
-            rows += [dict(r, group=os.path.join(task_dir, g), evaluated=evaluated, agents=agents)
-                     for r in read_jsonl(path)]
+            agents = len({(x["condition"], x["seed"]) for x in metrics})
+            rows += [dict(r, group=g, evaluated=ev is not None, agents=agents) for r in read_jsonl(path)]
     return rows
 
 
