@@ -36,7 +36,11 @@ def load_runs(dirs):
 
     raw = {}
     for d in dirs:
-        rows, evals = report.load(d)
+        rows, evals, invocations = [], [], []
+        for g, metrics, ev in report.groups(d):  # each group's metrics read once
+            rows += metrics
+            evals += [ev] if ev is not None else []
+            invocations += _invocations(g, metrics, ev)
         if not rows:
             continue
         r = raw.setdefault(rows[0]["task"], dict(dirs=[], rows=[], evals=[], invocations=[]))
@@ -47,7 +51,7 @@ def load_runs(dirs):
         r["dirs"].append(d)
         r["rows"] += rows
         r["evals"] += evals
-        r["invocations"] += _invocations(d)
+        r["invocations"] += invocations
     # a run trained but not yet evaluated (its machine was taken back first) has no eval records
     return {task: dict(dir=", ".join(r["dirs"]), rows=r["rows"], evals=r["evals"],
                        summary=report.eval_summary(r["evals"]) or {}, lam=report.lambda_table(r["rows"]),
@@ -59,19 +63,17 @@ TASKS = ("tail2", "tail3", "tail4")
 LAMBDA_ORDER_STEP = 0.05  # the least step of λ between neighbouring tasks that counts as "smaller" (claim 5)
 
 
-def _invocations(task_dir):
-    """Every group's invocations.jsonl rows (wall time and device of each command that trained it), each marked
-    with its group directory, whether the group has been evaluated and how many agents it trains."""
-    from lira_jax import report
+def _invocations(group_dir, metrics, ev):
+    """The group's invocations.jsonl rows (wall time and device of each command that trained it), each marked
+    with the group directory, whether the group has been evaluated (``ev``: its eval record or None) and how many
+    agents it trains (from its ``metrics`` rows); none if the group has no invocations.jsonl."""
     from lira_jax.train import read_jsonl
 
-    rows = []
-    for g, metrics, ev in report.groups(task_dir):
-        path = os.path.join(g, "invocations.jsonl")
-        if os.path.exists(path):
-            agents = len({(x["condition"], x["seed"]) for x in metrics})
-            rows += [dict(r, group=g, evaluated=ev is not None, agents=agents) for r in read_jsonl(path)]
-    return rows
+    path = os.path.join(group_dir, "invocations.jsonl")
+    if not os.path.exists(path):
+        return []
+    agents = len({(x["condition"], x["seed"]) for x in metrics})
+    return [dict(r, group=group_dir, evaluated=ev is not None, agents=agents) for r in read_jsonl(path)]
 
 
 def _fmt(m, h, digits=0):
