@@ -196,7 +196,8 @@ def write_summary(run_dir: str) -> str:
               "|---|---|---|---|---|---|"]
     for c in conds:
         _, m, h = cur[c]["score"]
-        lines.append(f"| {c} | {n_seeds[c]} | {n_ep[c]} | {m[-1]:.1f} ± {h[-1]:.1f} | "
+        score = f"{m[-1]:.1f} ± {h[-1]:.1f}" if n_seeds[c] > 1 else f"{m[-1]:.1f}"  # no spread over one seed
+        lines.append(f"| {c} | {n_seeds[c]} | {n_ep[c]} | {score} | "
                      f"{cur[c]['lambda'][1][-1]:.3f} | {cur[c]['gap'][1][-1]:.2f} |")
     lines.append("")
     if summ is not None:
@@ -219,7 +220,9 @@ def write_summary(run_dir: str) -> str:
               "Mean λ over the last 10 % of episodes per seed; robust mean ± 95 % CI (and std) over seeds.", "",
               "| condition | λ | std over seeds |", "|---|---|---|"]
     for c in conds:
-        lines.append(f"| {c} | {lam[c]['mean']:.3f} ± {lam[c]['half_width']:.3f} | {lam[c]['std']:.3f} |")
+        half = lam[c]["half_width"]
+        cell = f"{lam[c]['mean']:.3f} ± {half:.3f}" if np.isfinite(half) else f"{lam[c]['mean']:.3f}"
+        lines.append(f"| {c} | {cell} | {lam[c]['std']:.3f} |")
     lines.append("")
     lines += ["## Learning curves (mean and 95 % band over seeds)", ""]
     lines += [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]

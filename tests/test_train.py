@@ -407,6 +407,25 @@ def test_report_merges_hosts_seed_ranges(tmp_path):
     assert "| proposal | 6 | 2 |" in md
 
 
+def test_a_one_seed_summary_prints_means_without_a_spread(tmp_path):
+    """With one seed there is no spread over seeds: the score and λ cells hold the mean alone (they read
+    "± 0.0" and "± nan" before)."""
+    from lira_jax import report
+    from lira_jax.train import append_jsonl
+
+    g = tmp_path / "main"
+    g.mkdir()
+    append_jsonl(str(g / "metrics.jsonl"), [
+        {"task": "tail4", "condition": "proposal", "seed": 0, "agent": 0, "episode": ep, "score": 10.0 * ep,
+         "gap": 2.0, "lambda": 0.9, "dscale": 0.1, "l_m": 0.0, "l_a": 0.0, "gamma": 0.0, "kl": 0.0}
+        for ep in (1, 2, 3)])
+    report.write_summary(str(tmp_path))
+    md = open(tmp_path / "summary.md").read()
+    assert "| proposal | 1 | 3 | 30.0 | 0.900 | 2.00 |" in md
+    assert "| proposal | 0.900 | 0.000 |" in md
+    assert "nan" not in md and "± 0.0" not in md
+
+
 def test_episode_stats_robust_scale_follows_the_core_and_std_the_tails():
     """5 % of the disturbances at the box bound lift the standard deviation to ≈ 0.23 while the robust scale
     stays at the core's σ = 0.067."""
