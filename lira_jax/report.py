@@ -154,10 +154,13 @@ def plot_test(summary, run_dir):
     return path
 
 
-def _fmt(mean, half):
+def _fmt(mean, half, digits=None):
+    """``mean ± half``, or the mean alone where ``half`` is not finite (no spread); ``digits`` defaults to 0 for
+    |mean| ≥ 100, else 2."""
     if mean is None or not np.isfinite(mean):
         return "n/a"
-    digits = 0 if abs(mean) >= 100 else 2
+    if digits is None:
+        digits = 0 if abs(mean) >= 100 else 2
     return f"{mean:.{digits}f} ± {half:.{digits}f}" if np.isfinite(half) else f"{mean:.{digits}f}"
 
 
@@ -196,7 +199,7 @@ def write_summary(run_dir: str) -> str:
               "|---|---|---|---|---|---|"]
     for c in conds:
         _, m, h = cur[c]["score"]
-        score = f"{m[-1]:.1f} ± {h[-1]:.1f}" if n_seeds[c] > 1 else f"{m[-1]:.1f}"  # no spread over one seed
+        score = _fmt(m[-1], h[-1] if n_seeds[c] > 1 else np.nan, digits=1)  # no spread over one seed
         lines.append(f"| {c} | {n_seeds[c]} | {n_ep[c]} | {score} | "
                      f"{cur[c]['lambda'][1][-1]:.3f} | {cur[c]['gap'][1][-1]:.2f} |")
     lines.append("")
@@ -220,9 +223,7 @@ def write_summary(run_dir: str) -> str:
               "Mean λ over the last 10 % of episodes per seed; robust mean ± 95 % CI (and std) over seeds.", "",
               "| condition | λ | std over seeds |", "|---|---|---|"]
     for c in conds:
-        half = lam[c]["half_width"]
-        cell = f"{lam[c]['mean']:.3f} ± {half:.3f}" if np.isfinite(half) else f"{lam[c]['mean']:.3f}"
-        lines.append(f"| {c} | {cell} | {lam[c]['std']:.3f} |")
+        lines.append(f"| {c} | {_fmt(lam[c]['mean'], lam[c]['half_width'], digits=3)} | {lam[c]['std']:.3f} |")
     lines.append("")
     lines += ["## Learning curves (mean and 95 % band over seeds)", ""]
     lines += [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
