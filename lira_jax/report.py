@@ -60,7 +60,8 @@ def _sorted_conditions(conds):
 
 
 def curves(rows):
-    """{condition: {metric: (episodes, mean, half_width_95)}} over seeds."""
+    """{condition: {metric: (episodes, mean, half_width_95)}} over seeds; the half width is NaN at an episode with
+    fewer than two seeds' rows (no spread: ``_fmt`` prints the mean alone, ``fill_between`` draws no band)."""
     by = defaultdict(lambda: defaultdict(dict))  # cond -> episode -> seed -> row
     for r in rows:
         by[r["condition"]][r["episode"]][r["seed"]] = r
@@ -73,10 +74,8 @@ def curves(rows):
             for e in episodes:
                 v = np.array([row[key] for row in eps[e].values() if key in row], float)
                 mean.append(v.mean() if v.size else np.nan)
-                if v.size > 1:
-                    half.append(sstats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
-                else:
-                    half.append(0.0)
+                half.append(sstats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size) if v.size > 1
+                            else np.nan)
             out[c][key] = (np.array(episodes), np.array(mean), np.array(half))
     return out
 
@@ -199,8 +198,7 @@ def write_summary(run_dir: str) -> str:
               "|---|---|---|---|---|---|"]
     for c in conds:
         _, m, h = cur[c]["score"]
-        score = _fmt(m[-1], h[-1] if n_seeds[c] > 1 else np.nan, digits=1)  # no spread over one seed
-        lines.append(f"| {c} | {n_seeds[c]} | {n_ep[c]} | {score} | "
+        lines.append(f"| {c} | {n_seeds[c]} | {n_ep[c]} | {_fmt(m[-1], h[-1], digits=1)} | "
                      f"{cur[c]['lambda'][1][-1]:.3f} | {cur[c]['gap'][1][-1]:.2f} |")
     lines.append("")
     if summ is not None:
