@@ -77,7 +77,9 @@ def _invocations(group_dir, metrics, ev):
 
 
 def _fmt(m, h, digits=0):
-    return f"{m:.{digits}f} ± {h:.{digits}f}"
+    """``report._fmt`` with whole numbers by default (the scores here are hundreds; λ passes its digits)."""
+    from lira_jax import report
+    return report._fmt(m, h, digits)
 
 
 def _combine(res):
