@@ -77,7 +77,7 @@ def _invocations(group_dir, metrics, ev):
 
 
 def _fmt(m, h, digits=0):
-    """``report._fmt`` with whole numbers by default (the scores here are hundreds; λ passes its digits)."""
+    """``report._fmt`` with whole numbers (every ``mean ± half`` here is a test score, in the hundreds)."""
     from lira_jax import report
     return report._fmt(m, h, digits)
 
