@@ -73,7 +73,17 @@ def _invocations(group_dir, metrics, ev):
     if not os.path.exists(path):
         return []
     agents = len({(x["condition"], x["seed"]) for x in metrics})
-    return [dict(r, group=group_dir, evaluated=ev is not None, agents=agents) for r in read_jsonl(path)]
+    conditions = sorted({x["condition"] for x in metrics})
+    return [dict(r, group=group_dir, evaluated=ev is not None, agents=agents, conditions=conditions)
+            for r in read_jsonl(path)]
+
+
+def _source(run, cond):
+    """How many seeds of ``cond`` the run has and the devices that trained them, e.g. "12 seeds, NVIDIA H100 80GB
+    HBM3" or "1 seed, cpu" (a run trained on another machine than the 12-seed GPU runs is told apart)."""
+    n = len({r["seed"] for r in run["rows"] if r["condition"] == cond})
+    devices = sorted({x["device"] for x in run["invocations"] if cond in x.get("conditions", ())})
+    return f"{n} seed{'s' if n != 1 else ''}" + (f", {', '.join(devices)}" if devices else "")
 
 
 def _fmt(m, h, digits=0):
@@ -247,7 +257,7 @@ def ablation_claims(t3, stats):
         clear = lowest and all(m + h < v[0] for c, v in ms.items() if c != "no_lira")
         nom_lowest = all(np.isfinite(list(nom.values()))) and min(nom, key=nom.get) == "no_lira"
         verdict = "holds" if clear else "partly" if lowest or nom_lowest else "does not hold"
-        out.append((name, "Tail3 eq:metric: " + ", ".join(f"{c} {_fmt(*v)}" for c, v in ms.items())
+        out.append((name, "Tail3 eq:metric: " + ", ".join(f"{c} {_fmt(*v)} ({_source(t3, c)})" for c, v in ms.items())
                     + "; nominal-noise test score: " + ", ".join(f"{c} {v:.0f}" for c, v in nom.items()), verdict, rule))
     else:
         out.append((name, "no test results of a Tail3 `no_lira` run beside Proposal or another ablation",
@@ -261,7 +271,7 @@ def ablation_claims(t3, stats):
         ref = f"; Proposal: λ {_final(t3, 'proposal', 'lambda'):.3f}, gap {_final(t3, 'proposal', 'gap'):.2f}" \
             if have("proposal") else ""
         verdict = "holds" if lam >= LAMBDA_HIGH and gap > RHO else "partly" if gap > RHO else "does not hold"
-        out.append((name, f"Tail3 no_rnf: final λ {lam:.3f}, final gap {gap:.2f}{ref}", verdict, rule))
+        out.append((name, f"Tail3 no_rnf ({_source(t3, 'no_rnf')}): final λ {lam:.3f}, final gap {gap:.2f}{ref}", verdict, rule))
     else:
         out.append((name, "no Tail3 `no_rnf` run", "not run", rule))
     # -HRG: the adversary's scale does not come back to the prior's with λ → 1
@@ -275,7 +285,7 @@ def ablation_claims(t3, stats):
         prop = _final(t3, "proposal", "dscale") if have("proposal") else np.nan
         wide = lam >= LAMBDA_HIGH and sc > 2 * prior
         verdict = "holds" if wide and sc > prop else "partly" if wide else "does not hold"
-        out.append((name, f"Tail3 no_hrg: final λ {lam:.3f}, scale {sc:.3f}; prior (Nominal) {prior:.3f}, "
+        out.append((name, f"Tail3 no_hrg ({_source(t3, 'no_hrg')}): final λ {lam:.3f}, scale {sc:.3f}; prior (Nominal) {prior:.3f}, "
                     f"Proposal {prop:.3f}", verdict, rule))
     else:
         out.append((name, "no Tail3 `no_hrg` run (with Nominal for the prior's scale)", "not run", rule))
@@ -290,7 +300,7 @@ def ablation_claims(t3, stats):
         less_robust = k6p[0] - k6[0] > max(k6[1], k6p[1])
         n = int(lam >= LAMBDA_HIGH) + int(less_robust)
         verdict = "holds" if n == 2 else "partly" if n == 1 else "does not hold"
-        out.append((name, f"Tail3 no_mmb: final λ {lam:.3f}, k=6 test score {_fmt(*k6)} (Proposal {_fmt(*k6p)}); "
+        out.append((name, f"Tail3 no_mmb ({_source(t3, 'no_mmb')}): final λ {lam:.3f}, k=6 test score {_fmt(*k6)} (Proposal {_fmt(*k6p)}); "
                     f"nominal noise {stats('tail3', 'no_mmb', 'nominal')[0]:.0f} (Proposal "
                     f"{stats('tail3', 'proposal', 'nominal')[0]:.0f})", verdict, rule))
     else:
@@ -340,14 +350,15 @@ def write(runs, out_path, notes_path):
         lines.append(f"| {claim} | {ev} | **{verdict}** | {rule} |")
     lines += ["", "## Compute", "", "| task | device | agents | episodes | train wall (s) | eval wall (s) |",
               "|---|---|---|---|---|---|"]
-    total = 0.0
+    total = {}  # platform -> seconds
     for t, r in runs.items():
         eps = max(x["episode"] for x in r["rows"])
         for ev in r["evals"]:
             tm = ev.get("timing", {})
             lines.append(f"| {t} | {tm.get('device')} | {tm.get('agents')} | {eps} | {tm.get('train_wall_s', 0):.0f} | "
                          f"{tm.get('eval_wall_s', 0):.0f} |")
-            total += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
+            plat = tm.get("platform", "gpu")
+            total[plat] = total.get(plat, 0.0) + tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
         # conditions trained only (their machine was taken back before the evaluation): the wall time from the
         # commands that trained them
         inv = [x for x in r["invocations"] if not x["evaluated"]]
@@ -356,8 +367,11 @@ def write(runs, out_path, notes_path):
             devices = ", ".join(sorted({x["device"] for x in inv}))
             agents = sum({x["group"]: x["agents"] for x in inv}.values())
             lines.append(f"| {t} | {devices} | {agents} | {eps} | {wall:.0f} | not yet evaluated |")
-            total += wall
-    lines += ["", f"Total: {total:.0f} s of GPU time in these runs.", ""]
+            for x in inv:
+                total[x.get("platform", "gpu")] = total.get(x.get("platform", "gpu"), 0.0) + x["wall_s"]
+    gpu = sum(v for p, v in total.items() if p != "cpu")
+    lines += ["", f"Total: {gpu:.0f} s of GPU time" + (f" and {total['cpu']:.0f} s of CPU time" if "cpu" in total
+                                                       else "") + " in these runs.", ""]
     if os.path.exists(notes_path):
         lines += [open(notes_path).read()]
     with open(out_path, "w") as f:

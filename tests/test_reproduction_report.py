@@ -111,3 +111,23 @@ def test_per_condition_runs_of_one_task_merge_and_a_repeated_condition_is_refuse
     assert "| tail4 | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in open(out).read()
     with pytest.raises(SystemExit, match=r"\['proposal'\] of task tail4 already come from"):
         rr.load_runs(dirs[:1] + dirs[:1])
+
+
+def test_an_ablation_run_on_another_machine_is_labelled_and_its_cpu_time_counted_apart(tmp_path):
+    import json
+
+    gpu, cpu = tmp_path / "gpu" / "tail3", tmp_path / "cpu" / "tail3"
+    _write_group(str(gpu / "main"), "tail3", "proposal", seeds=3, episodes=10)
+    _write_group(str(cpu / "no_rnf"), "tail3", "no_rnf", seeds=1, episodes=10)
+    for d, dev, plat, wall in ((gpu, "NVIDIA H100 80GB HBM3", "gpu", 900.0), (cpu, "cpu", "cpu", 4000.0)):
+        group = d / ("main" if plat == "gpu" else "no_rnf")
+        with open(group / "invocations.jsonl", "w") as f:
+            f.write(json.dumps(dict(wall_s=wall, device=dev, platform=plat, time="2026-12-21T05:00:00")) + "\n")
+    runs = rr.load_runs([str(gpu), str(cpu)])
+    ev = {name: (evidence, verdict) for name, evidence, verdict, _ in rr.claims(runs)}
+    evidence, verdict = ev["-RNF violates the constraint even with λ → 1"]
+    assert evidence.startswith("Tail3 no_rnf (1 seed, cpu): final λ 0.600, final gap 1.50")
+    assert verdict == "does not hold"  # λ 0.6 < 0.9 and the gap 1.5 is not above ρ
+    assert rr._source(runs["tail3"], "proposal") == "3 seeds, NVIDIA H100 80GB HBM3"
+    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    assert "Total: 900 s of GPU time and 4000 s of CPU time in these runs." in text
