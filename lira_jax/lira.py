@@ -64,7 +64,11 @@ class LiRAConfig:
     Sizes: obs_dim, action_dim, disturbance_dim, reward_dim.
     Structure (separate compiles): flow ("odd" RNF | "transformable" for −RNF), adversary_gradient
       ("hrg" | "score" for −HRG), state_dependent_lambda, num_bins, rnf_bound, transformability,
-      residual_model, learning_rate, adaterm_* options, kl_samples.
+      residual_model, learning_rate, adaterm_* options, kl_samples, skip_nonfinite.
+      skip_nonfinite: a train step whose gradients or updated parameters/optimizer state are not all finite
+        leaves the agent's state unchanged and is counted in the ``nonfinite`` metric (True, the default; a
+        guard, not the paper: docs/deviations.md). False applies every step as it comes, as the paper's
+        PyTorch code does (one NaN gradient then makes every later number of that agent NaN).
       kl_samples: where the Monte-Carlo KL of L^φ is evaluated — "buffer" (the paper, Alg. 1: at d̂, the
         stored disturbances through HRG) or "fresh" (an experiment, not the paper: at base points of the
         current adversary, reparameterized, one per minibatch row; needs adversary_gradient="hrg";
@@ -100,6 +104,7 @@ class LiRAConfig:
     transformability: float = 0.99
     residual_model: bool = True
     learning_rate: float = 1e-3
+    skip_nonfinite: bool = True
     # fixed data statistics for input/output normalization (tuples; empty = none; docs/deviations.md)
     input_shift: tuple = ()
     input_scale: tuple = ()
@@ -130,6 +135,7 @@ class LiRAConfig:
         need(self.flow in FLOWS, "flow", FLOWS)
         need(self.adversary_gradient in ADVERSARY_GRADIENTS, "adversary_gradient", ADVERSARY_GRADIENTS)
         need(self.kl_samples in KL_SAMPLES, "kl_samples", KL_SAMPLES)
+        need(isinstance(self.skip_nonfinite, bool), "skip_nonfinite", "True or False")
         if self.kl_samples == "fresh" and self.adversary_gradient != "hrg":
             raise ValueError("LiRAConfig.kl_samples='fresh' reparameterizes samples of the adversary and needs "
                              f"adversary_gradient='hrg'; got {self.adversary_gradient!r}")
@@ -179,7 +185,8 @@ class LiRAConfig:
         """The fields that change the compiled program; configs with equal structure can be vmapped."""
         names = ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "flow", "adversary_gradient",
                  "kl_samples", "state_dependent_lambda", "num_bins", "rnf_bound", "transformability",
-                 "residual_model", "learning_rate", "input_shift", "input_scale", "output_scale", "gap_exclude")
+                 "residual_model", "learning_rate", "input_shift", "input_scale", "output_scale", "gap_exclude",
+                 "skip_nonfinite")
         return tuple((n, getattr(self, n)) for n in names)
 
     def hyper(self) -> "LiRAHyper":
@@ -470,15 +477,27 @@ def learner(config: LiRAConfig) -> Learner:
         any_valid = jnp.any(batch.mask)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        params, opt_state = jax.tree.map(lambda new, old: jnp.where(any_valid, new, old),
+        # A step with a non-finite gradient, parameter or optimizer statistic is skipped (skip_nonfinite): it
+        # would make every later number of this agent NaN. A finite step is the same update as without the guard
+        # (to float rounding: the check changes the compiled program).
+        finite = all_finite((grads, params, opt_state))
+        apply = any_valid & finite if config.skip_nonfinite else any_valid
+        params, opt_state = jax.tree.map(lambda new, old: jnp.where(apply, new, old),
                                          (params, opt_state), (state.params, state.opt_state))
         new_state = state.replace(params=params, opt_state=opt_state,
-                                  step=state.step + any_valid.astype(jnp.int32))
-        return new_state, metrics
+                                  step=state.step + apply.astype(jnp.int32))
+        return new_state, {**metrics, "nonfinite": (any_valid & ~finite).astype(jnp.float32),
+                           "skipped": (any_valid & ~apply).astype(jnp.float32)}
 
     return Learner(config=config, model=model, adversary=adversary, init=init, train_step=train_step,
                    loss=loss, disturb=disturb, lambda_value=lambda_value, gamma_value=gamma_value,
                    constraint_terms=constraint_terms)
+
+
+def all_finite(tree) -> jax.Array:
+    """True where every floating-point leaf of ``tree`` is finite (integer leaves, e.g. step counts, are)."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
 
 
 def _is_output_bias(path) -> bool:

@@ -61,10 +61,15 @@ def _sorted_conditions(conds):
 
 def curves(rows):
     """{condition: {metric: (episodes, mean, half_width_95)}} over seeds; the half width is NaN at an episode with
-    fewer than two seeds' rows (no spread: ``_fmt`` prints the mean alone, ``fill_between`` draws no band)."""
+    fewer than two seeds' rows (no spread: ``_fmt`` prints the mean alone, ``fill_between`` draws no band).
+    A seed whose training diverged (:func:`nonfinite_seeds`) is left out from its first non-finite episode on
+    (its later rows are meaningless, even where finite, e.g. the score of a policy with NaN parameters); an
+    episode with no seed left is absent."""
     by = defaultdict(lambda: defaultdict(dict))  # cond -> episode -> seed -> row
+    bad = nonfinite_seeds(rows)
     for r in rows:
-        by[r["condition"]][r["episode"]][r["seed"]] = r
+        if r["episode"] < bad.get(r["condition"], {}).get(r["seed"], np.inf):
+            by[r["condition"]][r["episode"]][r["seed"]] = r
     out = {}
     for c, eps in by.items():
         episodes = sorted(eps)
@@ -163,12 +168,26 @@ def _fmt(mean, half, digits=None):
     return f"{mean:.{digits}f} ± {half:.{digits}f}" if np.isfinite(half) else f"{mean:.{digits}f}"
 
 
+NONFINITE_KEYS = ("loss", "lambda", "gap", "dscale", "score")
+
+
+def nonfinite_seeds(rows):
+    """{condition: {seed: first episode with a non-finite training metric}} (a diverged run; empty if none)."""
+    out = defaultdict(dict)
+    for r in sorted(rows, key=lambda r: r["episode"]):
+        if any(k in r and not np.isfinite(r[k]) for k in NONFINITE_KEYS) and r["seed"] not in out[r["condition"]]:
+            out[r["condition"]][r["seed"]] = r["episode"]
+    return dict(out)
+
+
 def lambda_table(rows, frac: float = 0.1):
     """Final λ per condition: robust statistic over seeds of each seed's mean λ in the last ``frac``
-    of the episodes (the paper's Table "balance")."""
+    of the episodes (the paper's Table "balance"). A seed whose training diverged (:func:`nonfinite_seeds`) is
+    left out and counted in ``diverged``; with no seed left the statistics are NaN."""
     by = defaultdict(lambda: defaultdict(list))
     for r in rows:
         by[r["condition"]][r["seed"]].append((r["episode"], r["lambda"]))
+    bad = nonfinite_seeds(rows)
     out = {}
     for c, seeds in by.items():
         finals = []
@@ -176,9 +195,11 @@ def lambda_table(rows, frac: float = 0.1):
             v = sorted(v)
             k = max(1, int(round(frac * len(v))))
             finals.append(np.mean([x for _, x in v[-k:]]))
-        mean, half = statistics.robust_mean_ci(finals)
-        out[c] = {"mean": mean, "half_width": half, "std": float(np.std(finals, ddof=1)) if len(finals) > 1
-                  else 0.0, "per_seed": [float(x) for x in finals]}
+        ok = [x for x, sd in zip(finals, seeds) if np.isfinite(x) and sd not in bad.get(c, {})]
+        mean, half = statistics.robust_mean_ci(ok) if ok else (float("nan"), float("nan"))
+        out[c] = {"mean": mean, "half_width": half,
+                  "std": float(np.std(ok, ddof=1)) if len(ok) > 1 else 0.0 if ok else float("nan"),
+                  "per_seed": [float(x) for x in finals], "diverged": len(finals) - len(ok)}
     return out
 
 
@@ -197,10 +218,18 @@ def write_summary(run_dir: str) -> str:
     lines += ["| condition | seeds | episodes | final score (mean ± 95 % CI over seeds) | final λ | final gap |",
               "|---|---|---|---|---|---|"]
     for c in conds:
-        _, m, h = cur[c]["score"]
-        lines.append(f"| {c} | {n_seeds[c]} | {n_ep[c]} | {_fmt(m[-1], h[-1], digits=1)} | "
+        x, m, h = cur[c]["score"]
+        last = f"{n_ep[c]}" + (f" (finals at {x[-1]}: diverged later)" if x[-1] < n_ep[c] else "")
+        lines.append(f"| {c} | {n_seeds[c]} | {last} | {_fmt(m[-1], h[-1], digits=1)} | "
                      f"{cur[c]['lambda'][1][-1]:.3f} | {cur[c]['gap'][1][-1]:.2f} |")
     lines.append("")
+    bad = nonfinite_seeds(rows)
+    if bad:
+        lines += ["**Diverged training** (a non-finite loss, λ, gap, disturbance scale or score; the seed is left "
+                  "out of the curves and λ statistics from that episode on):", ""]
+        lines += [f"- {c}: " + ", ".join(f"seed {s} from episode {e}" for s, e in sorted(bad[c].items()))
+                  for c in _sorted_conditions(bad)]
+        lines.append("")
     if summ is not None:
         names = list(next(iter(summ["iqm"].values())))
         lines += ["## Test performance (Table \"performance\")", "",

@@ -320,3 +320,35 @@ def test_fresh_kl_samples_estimate_the_current_adversarys_kl():
     step = jax.tree.map(lambda p, d: p - 1e-3 * d / _norm(g["adversary"]), st.params["adversary"], g["adversary"])
     _, m2 = L_fresh.loss({**st.params, "adversary": step}, h, b, 3)
     assert float(m2["kl"]) < float(m_fresh["kl"])
+
+
+def test_a_nonfinite_step_is_skipped_and_counted_and_finite_steps_are_unchanged(shared):
+    """LiRAConfig.skip_nonfinite: one NaN row makes the gradient NaN; the step then leaves the state as it was
+    (skip_nonfinite=True, the default) or makes the parameters NaN (False, the paper's code). A finite step is
+    the same either way (to float rounding: the two are different compiled programs)."""
+    L, _ = shared
+    L_apply = lira.learner(lira.preset("proposal", OBS, ACT, DIST, skip_nonfinite=False))
+    h = _hyper("proposal")
+    st = L.init(jax.random.key(30), h)
+    good = _batch(jax.random.key(31))
+    bad = good._replace(s_next=good.s_next.at[3, 0].set(jnp.nan))
+    step, step_apply = jax.jit(L.train_step), jax.jit(L_apply.train_step)
+    s1, m1 = step(st, good)
+    s1a, m1a = step_apply(st, good)
+    for x, y in zip(jax.tree.leaves((s1.params, s1.opt_state)), jax.tree.leaves((s1a.params, s1a.opt_state))):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-12)
+    assert float(m1["nonfinite"]) == 0 and float(m1["skipped"]) == 0 and int(s1.step) == 1
+    s2, m2 = step(s1, bad)
+    assert float(m2["nonfinite"]) == 1 and float(m2["skipped"]) == 1 and int(s2.step) == 1
+    for x, y in zip(jax.tree.leaves((s2.params, s2.opt_state)), jax.tree.leaves((s1.params, s1.opt_state))):
+        np.testing.assert_array_equal(x, y)
+    s2a, m2a = step_apply(s1a, bad)
+    assert float(m2a["nonfinite"]) == 1 and float(m2a["skipped"]) == 0 and int(s2a.step) == 2
+    assert not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(s2a.params))
+    # vmapped: only the agent with the bad batch skips
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), good, bad)
+    sv, mv = jax.jit(jax.vmap(L.train_step))(jax.tree.map(lambda x: jnp.stack([x, x]), s1), both)
+    np.testing.assert_array_equal(mv["skipped"], [0.0, 1.0])
+    np.testing.assert_array_equal(sv.step, [2, 1])
+    with pytest.raises(ValueError, match="skip_nonfinite"):
+        lira.preset("proposal", OBS, ACT, DIST, skip_nonfinite=1)

@@ -85,6 +85,7 @@ def test_smoke_end_to_end(reference_run):
     # every stored transition is replayed exactly once per episode: ceil(16 e / 32) minibatches
     for r in rows:
         assert r["train_steps"] == math.ceil(16 * r["episode"] / 32)
+        assert r["nonfinite_steps"] == 0 and r["skipped_steps"] == 0  # LiRAConfig.skip_nonfinite had nothing to do
         assert all(np.isfinite(r[k]) for k in ("score", "l_m", "l_a", "gap", "lambda", "kl"))
     # the host driver splits its collection time into policy and native physics
     from lira_jax.train import read_jsonl
@@ -424,6 +425,31 @@ def test_a_one_seed_summary_prints_means_without_a_spread(tmp_path):
     assert "| proposal | 1 | 3 | 30.0 | 0.900 | 2.00 |" in md
     assert "| proposal | 0.900 | 0.000 |" in md
     assert "nan" not in md and "± 0.0" not in md
+
+
+def test_a_diverged_seed_is_named_and_left_out_of_the_curves_and_lambda_from_its_first_nan(tmp_path):
+    """A seed whose training went NaN (e.g. a run with skip_nonfinite=False) does not stop the report: the summary
+    names it and the episode it diverged in, and its later rows (even a finite score) leave the seed means."""
+    from lira_jax import report
+    from lira_jax.train import append_jsonl
+
+    g = tmp_path / "main"
+    g.mkdir()
+    nan = float("nan")
+    rows = [{"task": "tail3", "condition": "no_hrg", "seed": sd, "agent": sd, "episode": ep,
+             "score": (0.0 if sd == 1 and ep >= 8 else 100.0), "gap": 2.0,
+             "lambda": (nan if sd == 1 and ep >= 9 else 0.9), "dscale": 0.1, "loss": (nan if sd == 1 and ep >= 8
+                                                                                      else -1.0),
+             "l_m": 0.0, "l_a": 0.0, "gamma": 0.0, "kl": 0.0} for sd in (0, 1, 2) for ep in range(1, 11)]
+    append_jsonl(str(g / "metrics.jsonl"), rows)
+    assert report.nonfinite_seeds(rows) == {"no_hrg": {1: 8}}
+    lam = report.lambda_table(rows)["no_hrg"]
+    assert lam["diverged"] == 1 and lam["mean"] == pytest.approx(0.9)
+    x, m, _ = report.curves(rows)["no_hrg"]["score"]
+    np.testing.assert_array_equal(m, 100.0)  # seed 1's score 0 from episode 8 on is left out
+    report.write_summary(str(tmp_path))
+    md = open(tmp_path / "summary.md").read()
+    assert "- no_hrg: seed 1 from episode 8" in md and "| no_hrg | 3 | 10 | 100.0 ± 0.0 | 0.900 | 2.00 |" in md
 
 
 def test_episode_stats_robust_scale_follows_the_core_and_std_the_tails():

@@ -240,11 +240,17 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
         updates, q_opt_state = q_opt.update(g, state.qvae_opt, state.qvae)
         q_params = optax.apply_updates(state.qvae, updates)
         valid = jnp.any(batch.mask)
-        q_params, q_opt_state = _where_valid(valid, (q_params, q_opt_state), (state.qvae, state.qvae_opt))
+        # a non-finite q-VAE step is skipped like a LiRA one (LiRAConfig.skip_nonfinite, lira.train_step)
+        q_finite = lira.all_finite((g, q_params, q_opt_state))
+        q_apply = valid & q_finite if ll.config.skip_nonfinite else valid
+        q_params, q_opt_state = _where_valid(q_apply, (q_params, q_opt_state), (state.qvae, state.qvae_opt))
         lira_state, m_l = ll.train_step(state.lira, _latent_batch(state.qvae, batch))
         new = state.replace(qvae=q_params, qvae_opt=q_opt_state, lira=lira_state,
                             step=state.step + valid.astype(jnp.int32))
-        return new, _metrics(l_q + m_l["loss"], m_q, m_l)
+        m = _metrics(l_q + m_l["loss"], m_q, m_l)
+        m["nonfinite"] = jnp.maximum(m_l["nonfinite"], (valid & ~q_finite).astype(jnp.float32))
+        m["skipped"] = jnp.maximum(m_l["skipped"], (valid & ~q_apply).astype(jnp.float32))
+        return new, m
 
     def encode(state: QuadrupedState, obs):
         """z = sg(μ_enc(o)) for obs [..., 84] -> [..., 28]."""
@@ -295,11 +301,11 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
         def step(carry, rows, mask):
             st, sums, count = carry
             st, m = train_step(st, ObsBatch(rows.s, rows.a, rows.s_next, rows.r, rows.d, mask))
-            valid = jnp.any(mask)
-            sums = {k: sums[k] + jnp.where(valid, m[k], 0.0) for k in sums}
-            return (st, sums, count + valid.astype(jnp.float32)), None
+            used = jnp.any(mask) & (m["skipped"] == 0)  # a skipped (non-finite) step is only counted
+            sums = {k: sums[k] + (m[k] if k in COUNTED_KEYS else jnp.where(used, m[k], 0.0)) for k in sums}
+            return (st, sums, count + used.astype(jnp.float32)), None
 
-        zeros = {k: jnp.zeros(()) for k in METRIC_KEYS}
+        zeros = {k: jnp.zeros(()) for k in METRIC_KEYS + COUNTED_KEYS}
         (st, sums, count), _ = buffer_lib.replay(step, (state, zeros, jnp.zeros(())), buf, perm, start,
                                                  num_batches, cfg.batch_size)
         return st, sums, count
@@ -311,13 +317,14 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
 
     def replay_epoch(state: QuadrupedState, buf: buffer_lib.Buffer, key):
         """Every stored transition once, uniformly shuffled without replacement, minibatches of
-        ``batch_size``; returns the new state and the epoch means of the metrics (+ ``train_steps``).
+        ``batch_size``; returns the new state and the epoch means of the metrics (+ ``train_steps``, and the counts
+        ``nonfinite_steps`` and ``skipped_steps`` of the non-finite steps, LiRAConfig.skip_nonfinite).
 
         ``state`` is donated (do not reuse the argument)."""
         size = int(jax.device_get(buf.size))
         perm = permute(key, buf)
         nb = buffer_lib.num_minibatches(size, cfg.batch_size)
-        total = {k: 0.0 for k in METRIC_KEYS}
+        total = {k: 0.0 for k in METRIC_KEYS + COUNTED_KEYS}
         count = 0.0
         start = 0
         while start < nb:
@@ -328,8 +335,9 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
                 total[k] += float(sums[k])
             count += float(c)
             start += n
-        metrics = {k: v / max(count, 1.0) for k, v in total.items()}
+        metrics = {k: v / max(count, 1.0) for k, v in total.items() if k not in COUNTED_KEYS}
         metrics["train_steps"] = count
+        metrics["nonfinite_steps"], metrics["skipped_steps"] = total["nonfinite"], total["skipped"]
         return state, metrics
 
     return QuadrupedLearner(config=cfg, qvae=qv, lira=ll, init=jax.jit(init), train_step=train_step, loss=loss,
@@ -342,6 +350,7 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
 METRIC_KEYS = ("loss", "lira_loss", "l_m", "l_a", "gap", "lambda", "gamma", "slack", "residual", "kl",
                "mmb_mean", "mmb_mid", "qvae_loss", "qvae_rec", "qvae_dq", "qvae_kl", "qvae_log_w", "qvae_w",
                "qvae_scale", "qvae_active", "qvae_rmse")
+COUNTED_KEYS = ("nonfinite", "skipped")  # per-step indicators, summed over an epoch (not averaged)
 
 
 def _metrics(total, m_q, m_l):
