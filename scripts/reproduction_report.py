@@ -80,10 +80,16 @@ def _invocations(group_dir, metrics, ev):
 
 def _source(run, cond):
     """How many seeds of ``cond`` the run has and the devices that trained them, e.g. "12 seeds, NVIDIA H100 80GB
-    HBM3" or "1 seed, cpu" (a run trained on another machine than the 12-seed GPU runs is told apart)."""
+    HBM3" or "1 seed, cpu" (a run trained on another machine than the 12-seed GPU runs is told apart), and any
+    seed whose training diverged (``report.nonfinite_seeds``)."""
+    from lira_jax import report
+
     n = len({r["seed"] for r in run["rows"] if r["condition"] == cond})
     devices = sorted({x["device"] for x in run["invocations"] if cond in x.get("conditions", ())})
-    return f"{n} seed{'s' if n != 1 else ''}" + (f", {', '.join(devices)}" if devices else "")
+    bad = report.nonfinite_seeds([r for r in run["rows"] if r["condition"] == cond]).get(cond, {})
+    return (f"{n} seed{'s' if n != 1 else ''}" + (f", {', '.join(devices)}" if devices else "")
+            + "".join(f"; seed {s} diverged at episode {e}, its finals are over the episodes before"
+                      for s, e in sorted(bad.items())))
 
 
 def _fmt(m, h, digits=0):
@@ -381,7 +387,9 @@ def write(runs, out_path, notes_path):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2"])
+    ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2",
+                                                  "results/paper1_cpu/no_rnf_200/tail3",
+                                                  "results/paper1_cpu/no_hrg_200/tail3"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
     ap.add_argument("--notes", default="docs/reproduction_notes.md")
     args = ap.parse_args()
