@@ -477,13 +477,8 @@ def learner(config: LiRAConfig) -> Learner:
         any_valid = jnp.any(batch.mask)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        # A step with a non-finite gradient, parameter or optimizer statistic is skipped (skip_nonfinite): it
-        # would make every later number of this agent NaN. A finite step is the same update as without the guard
-        # (to float rounding: the check changes the compiled program).
-        finite = all_finite((grads, params, opt_state))
-        apply = any_valid & finite if config.skip_nonfinite else any_valid
-        params, opt_state = jax.tree.map(lambda new, old: jnp.where(apply, new, old),
-                                         (params, opt_state), (state.params, state.opt_state))
+        (params, opt_state), finite, apply = guarded_update(any_valid, config.skip_nonfinite, grads,
+                                                            (params, opt_state), (state.params, state.opt_state))
         new_state = state.replace(params=params, opt_state=opt_state,
                                   step=state.step + apply.astype(jnp.int32))
         return new_state, {**metrics, "nonfinite": (any_valid & ~finite).astype(jnp.float32),
@@ -494,10 +489,20 @@ def learner(config: LiRAConfig) -> Learner:
                    constraint_terms=constraint_terms)
 
 
-def all_finite(tree) -> jax.Array:
-    """True where every floating-point leaf of ``tree`` is finite (integer leaves, e.g. step counts, are)."""
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+COUNTED_METRICS = ("nonfinite", "skipped")  # train_step's per-step indicators: an epoch sums them, not averages
+
+
+def guarded_update(valid, skip_nonfinite: bool, grads, new, old):
+    """``(new or old, finite, applied)`` for one train step: ``new`` (the updated parameters and optimizer state)
+    where the step is applied, else ``old``. A step is applied if its minibatch has a valid row and, with
+    ``skip_nonfinite`` (LiRAConfig), every gradient and every new value is finite: a non-finite step would make every
+    later number of the agent NaN. A finite step is the same update as without the guard (to float rounding: the
+    check changes the compiled program)."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves((grads, new))
+              if jnp.issubdtype(x.dtype, jnp.inexact)]  # integer leaves (step counts) are finite
+    finite = jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+    apply = valid & finite if skip_nonfinite else valid
+    return jax.tree.map(lambda n, o: jnp.where(apply, n, o), new, old), finite, apply
 
 
 def _is_output_bias(path) -> bool:

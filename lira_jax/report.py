@@ -195,7 +195,7 @@ def lambda_table(rows, frac: float = 0.1):
             v = sorted(v)
             k = max(1, int(round(frac * len(v))))
             finals.append(np.mean([x for _, x in v[-k:]]))
-        ok = [x for x, sd in zip(finals, seeds) if np.isfinite(x) and sd not in bad.get(c, {})]
+        ok = [x for x, sd in zip(finals, seeds) if sd not in bad.get(c, {})]  # a NaN λ marks its seed bad
         mean, half = statistics.robust_mean_ci(ok) if ok else (float("nan"), float("nan"))
         out[c] = {"mean": mean, "half_width": half,
                   "std": float(np.std(ok, ddof=1)) if len(ok) > 1 else 0.0 if ok else float("nan"),

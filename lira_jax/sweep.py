@@ -474,6 +474,24 @@ def group_setups(resolved: dict, tasks=None):
                              eval_keys=eval_keys, fingerprint=fp, fingerprint_defaults=fp_defaults, mesh=mesh)
 
 
+def restore_group(g: GroupSetup, episode: Optional[int] = None):
+    """``(episode, agents, buffers, meta)`` of group ``g``'s checkpoint after ``episode`` (default: the latest),
+    restored into the group's own structure (for scripts that reopen a run, e.g. ``scripts/gap_decomposition.py``);
+    ``None`` when the group has no checkpoint."""
+    from lira_jax.checkpoint import RunCheckpointer
+
+    ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint, defaults=g.fingerprint_defaults)
+    try:
+        ep = ckpt.latest_episode() if episode is None else episode
+        if ep is None:
+            return None
+        like = g.trainer.init(g.init_keys, g.hypers)
+        agents, buffers, _, meta = ckpt.restore(ep, like.agents, like.buffers)
+    finally:
+        ckpt.close()
+    return ep, agents, buffers, meta
+
+
 def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True,
         time_limit: Optional[float] = None):
     import jax

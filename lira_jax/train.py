@@ -330,10 +330,11 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
             # the episode's metrics average the applied steps; a skipped one (non-finite, LiRAConfig.skip_nonfinite)
             # is only counted
             used = jnp.any(mask) & (m["skipped"] == 0)
-            sums = {k: sums[k] + (m[k] if k in _COUNTED else jnp.where(used, m[k], 0.0)) for k in sums}
+            sums = {k: sums[k] + (m[k] if k in lira.COUNTED_METRICS else jnp.where(used, m[k], 0.0))
+                    for k in sums}
             return (st, sums, count + used.astype(jnp.float32)), None
 
-        zeros = {k: jnp.zeros(()) for k in _metric_keys() + _COUNTED}
+        zeros = {k: jnp.zeros(()) for k in _metric_keys() + lira.COUNTED_METRICS}
         (st, sums, count), _ = buffer_lib.replay(step, (lira_state, zeros, jnp.zeros(())), buf, perm,
                                                  start, num_batches, config.batch_size,
                                                  unroll=min(config.replay_unroll, num_batches))
@@ -353,7 +354,7 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
         perm = permute(shard_agents(keys, mesh), state.buffers)
         nb = buffer_lib.num_minibatches(size, config.batch_size)
         lira_state = state.agents.lira
-        total = {k: np.zeros(a) for k in _metric_keys() + _COUNTED}
+        total = {k: np.zeros(a) for k in _metric_keys() + lira.COUNTED_METRICS}
         count = np.zeros(a)
         start = 0
         while start < nb:
@@ -364,7 +365,7 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
                 total[k] += sums[k]
             count += c
             start += n
-        metrics = {k: v / np.maximum(count, 1) for k, v in total.items() if k not in _COUNTED}
+        metrics = {k: v / np.maximum(count, 1) for k, v in total.items() if k not in lira.COUNTED_METRICS}
         metrics["train_steps"] = count
         metrics["nonfinite_steps"] = total["nonfinite"]  # steps with a non-finite gradient or update
         metrics["skipped_steps"] = total["skipped"]  # ... of which not applied (all of them by default)
@@ -383,8 +384,6 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
 def _metric_keys():
     return ("loss", "l_m", "l_a", "gap", "lambda", "gamma", "slack", "residual", "kl", "mmb_mean", "mmb_mid")
 
-
-_COUNTED = ("nonfinite", "skipped")  # per-step indicators of train_step, summed over the episode (not averaged)
 
 
 def episode_stats(ro: Rollout) -> dict:

@@ -47,21 +47,17 @@ def decompose(run_out: str, rows: int):
     from lira_jax import buffer as buffer_lib
     from lira_jax import lira
     from lira_jax import sweep
-    from lira_jax.checkpoint import RunCheckpointer
 
     resolved = json.load(open(os.path.join(run_out, "sweep.json")))
     resolved["out"] = run_out  # the directory may have moved since the run
     jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
     out = []
     for g in sweep.group_setups(resolved):
-        ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint, defaults=g.fingerprint_defaults)
-        latest = ckpt.latest_episode()
-        if latest is None:
+        restored = sweep.restore_group(g)
+        if restored is None:
             print(f"{g.dir}: no checkpoint, skipped", file=sys.stderr)
             continue
-        like = g.trainer.init(g.init_keys, g.hypers)
-        agents, buffers, _, meta = ckpt.restore(latest, like.agents, like.buffers)
-        ckpt.close()
+        latest, agents, buffers, meta = restored
         if meta.get("extra", {}).get("eval_only"):
             print(f"{g.dir}: an evaluation-only checkpoint (no buffers to decompose the gap on), skipped",
                   file=sys.stderr)

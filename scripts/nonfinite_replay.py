@@ -44,7 +44,6 @@ def replay(run_out: str, episode=None, agent_index=None):
     from lira_jax import adversary as adv_lib
     from lira_jax import buffer as buffer_lib
     from lira_jax import lira, sweep, train
-    from lira_jax.checkpoint import RunCheckpointer
     from lira_jax.model import normalize_state
 
     resolved = json.load(open(os.path.join(run_out, "sweep.json")))
@@ -52,14 +51,11 @@ def replay(run_out: str, episode=None, agent_index=None):
     jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
     found = []
     for g in sweep.group_setups(resolved):
-        ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint, defaults=g.fingerprint_defaults)
-        ep = ckpt.latest_episode() if episode is None else episode
-        if ep is None:
+        restored = sweep.restore_group(g, episode)
+        if restored is None:
             print(f"{g.dir}: no checkpoint, skipped", file=sys.stderr)
             continue
-        like = g.trainer.init(g.init_keys, g.hypers)
-        agents, buffers, _, _ = ckpt.restore(ep, like.agents, like.buffers)
-        ckpt.close()
+        ep, agents, buffers, _ = restored
         state = train.GroupState(agents=agents, buffers=buffers)
         pair = jax.vmap(jax.random.split)(train._fold_in(g.run_keys, ep))  # as train.run_group does
         state, ro = g.trainer.collect(state, pair[:, 0])

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections import defaultdict
 
 import numpy as np
 
@@ -263,7 +264,8 @@ def ablation_claims(t3, stats):
         clear = lowest and all(m + h < v[0] for c, v in ms.items() if c != "no_lira")
         nom_lowest = all(np.isfinite(list(nom.values()))) and min(nom, key=nom.get) == "no_lira"
         verdict = "holds" if clear else "partly" if lowest or nom_lowest else "does not hold"
-        out.append((name, "Tail3 eq:metric: " + ", ".join(f"{c} {_fmt(*v)} ({_source(t3, c)})" for c, v in ms.items())
+        out.append((name, "Tail3 eq:metric: "
+                    + ", ".join(f"{c} {_fmt(*v)} ({_source(t3, c)})" for c, v in ms.items())
                     + "; nominal-noise test score: " + ", ".join(f"{c} {v:.0f}" for c, v in nom.items()), verdict, rule))
     else:
         out.append((name, "no test results of a Tail3 `no_lira` run beside Proposal or another ablation",
@@ -277,7 +279,8 @@ def ablation_claims(t3, stats):
         ref = f"; Proposal: λ {_final(t3, 'proposal', 'lambda'):.3f}, gap {_final(t3, 'proposal', 'gap'):.2f}" \
             if have("proposal") else ""
         verdict = "holds" if lam >= LAMBDA_HIGH and gap > RHO else "partly" if gap > RHO else "does not hold"
-        out.append((name, f"Tail3 no_rnf ({_source(t3, 'no_rnf')}): final λ {lam:.3f}, final gap {gap:.2f}{ref}", verdict, rule))
+        out.append((name, f"Tail3 no_rnf ({_source(t3, 'no_rnf')}): final λ {lam:.3f}, final gap {gap:.2f}{ref}",
+                    verdict, rule))
     else:
         out.append((name, "no Tail3 `no_rnf` run", "not run", rule))
     # -HRG: the adversary's scale does not come back to the prior's with λ → 1
@@ -291,7 +294,8 @@ def ablation_claims(t3, stats):
         prop = _final(t3, "proposal", "dscale") if have("proposal") else np.nan
         wide = lam >= LAMBDA_HIGH and sc > 2 * prior
         verdict = "holds" if wide and sc > prop else "partly" if wide else "does not hold"
-        out.append((name, f"Tail3 no_hrg ({_source(t3, 'no_hrg')}): final λ {lam:.3f}, scale {sc:.3f}; prior (Nominal) {prior:.3f}, "
+        out.append((name, f"Tail3 no_hrg ({_source(t3, 'no_hrg')}): final λ {lam:.3f}, scale {sc:.3f}; "
+                    f"prior (Nominal) {prior:.3f}, "
                     f"Proposal {prop:.3f}", verdict, rule))
     else:
         out.append((name, "no Tail3 `no_hrg` run (with Nominal for the prior's scale)", "not run", rule))
@@ -306,7 +310,8 @@ def ablation_claims(t3, stats):
         less_robust = k6p[0] - k6[0] > max(k6[1], k6p[1])
         n = int(lam >= LAMBDA_HIGH) + int(less_robust)
         verdict = "holds" if n == 2 else "partly" if n == 1 else "does not hold"
-        out.append((name, f"Tail3 no_mmb ({_source(t3, 'no_mmb')}): final λ {lam:.3f}, k=6 test score {_fmt(*k6)} (Proposal {_fmt(*k6p)}); "
+        out.append((name, f"Tail3 no_mmb ({_source(t3, 'no_mmb')}): final λ {lam:.3f}, k=6 test score {_fmt(*k6)} "
+                    f"(Proposal {_fmt(*k6p)}); "
                     f"nominal noise {stats('tail3', 'no_mmb', 'nominal')[0]:.0f} (Proposal "
                     f"{stats('tail3', 'proposal', 'nominal')[0]:.0f})", verdict, rule))
     else:
@@ -356,15 +361,14 @@ def write(runs, out_path, notes_path):
         lines.append(f"| {claim} | {ev} | **{verdict}** | {rule} |")
     lines += ["", "## Compute", "", "| task | device | agents | episodes | train wall (s) | eval wall (s) |",
               "|---|---|---|---|---|---|"]
-    total = {}  # platform -> seconds
+    total = defaultdict(float)  # platform -> seconds
     for t, r in runs.items():
         eps = max(x["episode"] for x in r["rows"])
         for ev in r["evals"]:
             tm = ev.get("timing", {})
             lines.append(f"| {t} | {tm.get('device')} | {tm.get('agents')} | {eps} | {tm.get('train_wall_s', 0):.0f} | "
                          f"{tm.get('eval_wall_s', 0):.0f} |")
-            plat = tm.get("platform", "gpu")
-            total[plat] = total.get(plat, 0.0) + tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
+            total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
         # conditions trained only (their machine was taken back before the evaluation): the wall time from the
         # commands that trained them
         inv = [x for x in r["invocations"] if not x["evaluated"]]
@@ -374,7 +378,7 @@ def write(runs, out_path, notes_path):
             agents = sum({x["group"]: x["agents"] for x in inv}.values())
             lines.append(f"| {t} | {devices} | {agents} | {eps} | {wall:.0f} | not yet evaluated |")
             for x in inv:
-                total[x.get("platform", "gpu")] = total.get(x.get("platform", "gpu"), 0.0) + x["wall_s"]
+                total[x.get("platform", "gpu")] += x["wall_s"]
     gpu = sum(v for p, v in total.items() if p != "cpu")
     lines += ["", f"Total: {gpu:.0f} s of GPU time" + (f" and {total['cpu']:.0f} s of CPU time" if "cpu" in total
                                                        else "") + " in these runs.", ""]

@@ -187,10 +187,6 @@ class QuadrupedLearner(NamedTuple):
     store: Callable  # (buffer, obs, a, obs_next, d, r=None) -> Buffer
 
 
-def _where_valid(valid, new, old):
-    return jax.tree.map(lambda n, o: jnp.where(valid, n, o), new, old)
-
-
 def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
     """Build the quadruped learner of ``config`` (default: the paper's, :class:`QuadrupedConfig`)."""
     config = QuadrupedConfig() if config is None else config
@@ -241,9 +237,8 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
         q_params = optax.apply_updates(state.qvae, updates)
         valid = jnp.any(batch.mask)
         # a non-finite q-VAE step is skipped like a LiRA one (LiRAConfig.skip_nonfinite, lira.train_step)
-        q_finite = lira.all_finite((g, q_params, q_opt_state))
-        q_apply = valid & q_finite if ll.config.skip_nonfinite else valid
-        q_params, q_opt_state = _where_valid(q_apply, (q_params, q_opt_state), (state.qvae, state.qvae_opt))
+        (q_params, q_opt_state), q_finite, q_apply = lira.guarded_update(
+            valid, ll.config.skip_nonfinite, g, (q_params, q_opt_state), (state.qvae, state.qvae_opt))
         lira_state, m_l = ll.train_step(state.lira, _latent_batch(state.qvae, batch))
         new = state.replace(qvae=q_params, qvae_opt=q_opt_state, lira=lira_state,
                             step=state.step + valid.astype(jnp.int32))
@@ -302,10 +297,11 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
             st, sums, count = carry
             st, m = train_step(st, ObsBatch(rows.s, rows.a, rows.s_next, rows.r, rows.d, mask))
             used = jnp.any(mask) & (m["skipped"] == 0)  # a skipped (non-finite) step is only counted
-            sums = {k: sums[k] + (m[k] if k in COUNTED_KEYS else jnp.where(used, m[k], 0.0)) for k in sums}
+            sums = {k: sums[k] + (m[k] if k in lira.COUNTED_METRICS else jnp.where(used, m[k], 0.0))
+                    for k in sums}
             return (st, sums, count + used.astype(jnp.float32)), None
 
-        zeros = {k: jnp.zeros(()) for k in METRIC_KEYS + COUNTED_KEYS}
+        zeros = {k: jnp.zeros(()) for k in METRIC_KEYS + lira.COUNTED_METRICS}
         (st, sums, count), _ = buffer_lib.replay(step, (state, zeros, jnp.zeros(())), buf, perm, start,
                                                  num_batches, cfg.batch_size)
         return st, sums, count
@@ -324,7 +320,7 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
         size = int(jax.device_get(buf.size))
         perm = permute(key, buf)
         nb = buffer_lib.num_minibatches(size, cfg.batch_size)
-        total = {k: 0.0 for k in METRIC_KEYS + COUNTED_KEYS}
+        total = {k: 0.0 for k in METRIC_KEYS + lira.COUNTED_METRICS}
         count = 0.0
         start = 0
         while start < nb:
@@ -335,7 +331,7 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
                 total[k] += float(sums[k])
             count += float(c)
             start += n
-        metrics = {k: v / max(count, 1.0) for k, v in total.items() if k not in COUNTED_KEYS}
+        metrics = {k: v / max(count, 1.0) for k, v in total.items() if k not in lira.COUNTED_METRICS}
         metrics["train_steps"] = count
         metrics["nonfinite_steps"], metrics["skipped_steps"] = total["nonfinite"], total["skipped"]
         return state, metrics
@@ -350,7 +346,6 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
 METRIC_KEYS = ("loss", "lira_loss", "l_m", "l_a", "gap", "lambda", "gamma", "slack", "residual", "kl",
                "mmb_mean", "mmb_mid", "qvae_loss", "qvae_rec", "qvae_dq", "qvae_kl", "qvae_log_w", "qvae_w",
                "qvae_scale", "qvae_active", "qvae_rmse")
-COUNTED_KEYS = ("nonfinite", "skipped")  # per-step indicators, summed over an epoch (not averaged)
 
 
 def _metrics(total, m_q, m_l):
