@@ -269,14 +269,19 @@ def _core_forward(x, sp: _Spline):
 def _core_inverse(y, sp: _Spline):
     xa, xb, w, ya, yb, lam, wb, wc, dca, dbc = _select(_bin_table(sp), sp.yk, y)
     y = _wclamp(y, ya, yb)
-    left = y <= ya + dca
+    # The piece is chosen on the same number that enters it: testing ``y <= ya + dca`` instead can pass
+    # (ya + dca rounds up) with y - ya a few ulps above dca, and then den1 < 0 when wc is large -- a NaN
+    # log-det that stopped a -HRG run (results/paper1_cpu/nonfinite_no_hrg_ep158.json). Both distances are
+    # also clamped into their piece, so each denominator stays >= min(1, wc) times its piece's length.
+    a = y - ya
+    left = a <= dca
     # left piece: a = y - y_k in [0, yc - y_k]; x = x_k + theta w
-    a1 = jnp.where(left, y - ya, dca)
+    a1 = _st_clamp(jnp.where(left, a, dca), 0.0, dca)
     den1 = wc * (dca - a1) + a1
     x1 = xa + (lam * a1 / den1) * w
     ld1 = jnp.log(wc * lam * dca) + jnp.log(w) - 2.0 * jnp.log(den1)
     # right piece: b = y_{k+1} - y in [0, y_{k+1} - yc]; x = x_{k+1} - (1 - theta) w
-    b2 = jnp.where(left, dbc, yb - y)
+    b2 = _st_clamp(jnp.where(left, dbc, yb - y), 0.0, dbc)
     den2 = wc * (dbc - b2) + wb * b2
     x2 = xb - (wb * (1.0 - lam) * b2 / den2) * w
     ld2 = jnp.log(wb * wc * (1.0 - lam) * dbc) + jnp.log(w) - 2.0 * jnp.log(den2)

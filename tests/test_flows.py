@@ -263,6 +263,48 @@ def test_gradients_finite_everywhere(kind):
 
 
 @pytest.mark.parametrize("kind", F.KINDS)
+def test_inverse_finite_within_ulps_of_the_interior_point(kind):
+    # y a few ulps either side of each bin's interior point y_c = g(x_k + lambda w), on saturated rows
+    # (|raw| ~ 30, so wc and the bin aspect ratios are extreme): the piece test and the distance that enters
+    # the piece must agree, or a denominator goes negative (the -HRG NaN of tests/fixtures/box_knot_nan.json)
+    raw = _raw(kind, std=1.0, seed=11) * 30.0
+    xk, _, _ = _knots(kind, raw)
+    x_lam = (xk[:, :-1] + _lambdas(kind, raw) * np.diff(xk, axis=1)).astype(np.float32)
+    filler = np.zeros((N, M - x_lam.shape[1]), np.float32)
+    yc, _ = _fwd(kind, np.concatenate([x_lam, filler], 1), raw)
+    yc = yc[:, :x_lam.shape[1]]
+    shifted = [yc]
+    for _ in range(4):
+        shifted = [np.nextafter(shifted[0], -np.inf, dtype=np.float32)] + shifted
+        shifted.append(np.nextafter(shifted[-1], np.inf, dtype=np.float32))
+    pts = np.concatenate(shifted, 1)[:, :M]
+    pts = np.concatenate([pts, np.zeros((N, M - pts.shape[1]), np.float32)], 1)
+    a = _analysis(kind, pts, raw)
+    assert np.all(np.isfinite(a["xi"])) and np.all(np.isfinite(a["ldi_x"]))
+    # the inverse still inverts there: g(g^{-1}(y)) = y up to the map's slope (exp(-log|dx/dy|)) times a few
+    # ulps of x -- saturated rows have slopes of 1e6 and more, where one ulp of x moves y visibly
+    y_back, _ = _fwd(kind, a["xi"], raw)
+    slope = np.exp(-a["ldi_x"].astype(np.float64))
+    tol = slope * 8.0 * np.spacing(np.abs(a["xi"]) + 1e-3) + 1e-5 * B
+    assert np.all(np.abs(y_back - pts) <= tol)
+
+
+def test_box_inverse_regression_degenerate_bin():
+    # the stored disturbance of the -HRG run that went NaN in episode 158 (tests/fixtures/README.md)
+    fx = json.loads((pathlib.Path(__file__).parent / "fixtures" / "box_knot_nan.json").read_text())
+    raw, d = np.asarray(fx["raw_adversary"], np.float32), np.asarray(fx["d"], np.float32)
+    kw = dict(kind="box", num_bins=fx["num_bins"], bound=fx["d_max"], alpha=fx["alpha"])
+    x, ld = F.transform(d, raw, inverse=True, **kw)
+    assert np.all(np.isfinite(np.asarray(ld))), ld
+    y, ld_fwd = F.transform(x, raw, **kw)
+    np.testing.assert_allclose(np.asarray(y), d, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ld), -np.asarray(ld_fwd), rtol=1e-3)
+    grad = jax.grad(lambda r: F.box_flow_log_prob(d, r, d_max=fx["d_max"], num_bins=fx["num_bins"],
+                                                   alpha=fx["alpha"]))(raw)
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+@pytest.mark.parametrize("kind", F.KINDS)
 def test_jit_and_vmap_match_eager(kind):
     # (XLA fuses differently under jit, eager and vmap: float32 results agree to a few ulps times
     # the local slope)
