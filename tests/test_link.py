@@ -946,6 +946,10 @@ def test_config_validation_names_the_field():
         F.FaultConfig(loss=1.5)
     with pytest.raises(ValueError, match="delay_spike_s"):
         F.FaultConfig(delay_spike_s=(0.3, 0.1))
+    with pytest.raises(ValueError, match="ensure_each_by"):
+        F.FaultConfig(ensure_each_by=0)
+    with pytest.raises(ValueError, match="ensure_each_by"):
+        F.FaultConfig(ensure_each_by=True)
     with pytest.raises(ValueError, match="loopback"):
         F.FaultProxy(("10.1.2.3", 5000))
 
@@ -1014,3 +1018,29 @@ def test_lockstep_survives_fault_proxy():
     # the restart forces one new session; a lost or late RESET under load may force another re-handshake
     assert hc["cmds_resent"] > 0 and hc["session_changes"] >= 1 and rc["restarts"] == 1 and rc["sessions"] >= 2
     assert rc["obs_resent"] > 0, summary
+
+
+def test_fault_proxy_ensure_each_by_forces_every_enabled_fault():
+    """With probabilities far too small to fire in a short run, ensure_each_by still makes every enabled fault
+    happen (once each) soon after that many datagrams, and a fault whose probability is 0 never."""
+    robot = ToyRobot(lockstep=True)
+    tiny = 1e-12
+    cfg = F.FaultConfig(seed=0, loss=tiny, delay_spike_prob=tiny, delay_spike_s=(0.01, 0.02), duplicate_prob=tiny,
+                        reorder_prob=tiny, reorder_hold_s=0.01, garbage_prob=tiny, wrong_token_prob=tiny,
+                        foreign_prob=0.0, ensure_each_by=6, max_duration_s=30.0)
+    proxy = F.FaultProxy(robot.address, cfg).start()
+    host = host_for(proxy.address, cmd_resend_s=0.005, obs_timeout_s=0.5, hello_retry_s=0.01, reset_retry_s=0.01)
+    try:
+        host.connect(timeout=5.0)
+        obs = host.reset(timeout=5.0)
+        for _ in range(20):
+            host.send_cmd(np.zeros(4), np.zeros(2), answers_seq=obs.seq)
+            obs = host.recv_obs() or obs
+    finally:
+        host.close()
+        proxy.stop()
+        robot.stop()
+    ps = proxy.stats
+    for k in ("dropped", "delayed", "held", "duplicated", "garbage", "wrong_token"):
+        assert ps[k] == 1, (k, nonzero(ps))
+    assert ps["foreign"] == 0, nonzero(ps)

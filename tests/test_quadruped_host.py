@@ -263,9 +263,13 @@ def test_fault_injection_loop_survives_and_counts(loop, tmp_path):
     from lira_jax.train import read_jsonl
 
     out = str(tmp_path / "faults")
+    # max_duration_s (the proxy's safety stop; it is stopped below anyway) must outlast a cold compile of the
+    # loop: under `-k` this test compiles it, 100+ s on a loaded 2-core machine, and a proxy that stopped
+    # mid-run made the loop fail ("did not answer 3 RESETs") or see no wrong token. ensure_each_by makes every
+    # fault happen at least once whatever the timing.
     cfg = F.FaultConfig(seed=5, loss=0.2, delay_spike_prob=0.05, delay_spike_s=(0.05, 0.15), duplicate_prob=0.08,
                         reorder_prob=0.08, reorder_hold_s=0.01, garbage_prob=0.1, wrong_token_prob=0.05,
-                        foreign_prob=0.08, max_duration_s=100.0)
+                        foreign_prob=0.08, max_duration_s=900.0, ensure_each_by=40)
     link_cfg = dict(cmd_resend_s=0.01, obs_timeout_s=0.5, rehandshake_after_s=0.3, hello_retry_s=0.02,
                     reset_retry_s=0.02, handshake_timeout_s=10.0)
     with Robot(restart_after_steps=16) as robot:
@@ -276,7 +280,7 @@ def test_fault_injection_loop_survives_and_counts(loop, tmp_path):
         finally:
             proxy.stop()
     ps, rs = proxy.stats, robot.stats
-    assert proxy.error is None
+    assert proxy.error is None and proxy.stop_reason == "stopped", (proxy.error, proxy.stop_reason)
     rows = read_jsonl(os.path.join(out, "metrics.jsonl"))
     assert len(rows) == EPISODES and summary["episodes"] == EPISODES
     for k in ("dropped", "delayed", "duplicated", "garbage", "wrong_token", "foreign"):

@@ -66,6 +66,11 @@ class FaultConfig:
     restart_after_packets: Optional[int] = None  # ... or after this many host->robot datagrams
     max_packets: int = 100_000  # datagrams received + injected; the thread stops after that
     max_duration_s: float = 120.0
+    # every fault whose probability is > 0 happens at least once by the time this many datagrams have arrived
+    # (both directions): from that datagram on, a fault that has not happened yet is forced (its own draw is
+    # still made, so runs stay seeded and reproducible in arrival order). None: faults are purely random, and a
+    # short run may see none of a rare one.
+    ensure_each_by: Optional[int] = None
 
     def __post_init__(self):
         for name in ("loss", "delay_spike_prob", "duplicate_prob", "reorder_prob", "garbage_prob",
@@ -92,6 +97,11 @@ class FaultConfig:
             raise ValueError(f"FaultConfig.max_packets must be an int >= 1, got {self.max_packets!r}")
         if not (isinstance(self.max_duration_s, (int, float)) and 0 < self.max_duration_s <= 3600):
             raise ValueError(f"FaultConfig.max_duration_s must be in (0, 3600] s, got {self.max_duration_s!r}")
+        if self.ensure_each_by is not None and not (isinstance(self.ensure_each_by, int)
+                                                    and not isinstance(self.ensure_each_by, bool)
+                                                    and self.ensure_each_by >= 1):
+            raise ValueError(f"FaultConfig.ensure_each_by must be None or an int >= 1 (datagrams), "
+                             f"got {self.ensure_each_by!r}")
 
 
 _STATS = ("from_host", "from_robot", "forwarded_to_robot", "forwarded_to_host", "dropped", "delayed", "held",
@@ -286,30 +296,37 @@ class FaultProxy:
         out = self._robot_sock if direction == "to_robot" else self._host_sock
         index = self._arrivals[direction]
         self._arrivals[direction] += 1
-        if r.random() < cfg.garbage_prob:
+        due = cfg.ensure_each_by is not None and sum(self._arrivals.values()) >= cfg.ensure_each_by
+        with self._lock:
+            done = dict(self._stats)
+
+        def hit(prob: float, stat: str) -> bool:  # the draw is made either way
+            return (r.random() < prob) or (due and prob > 0.0 and done[stat] == 0)
+
+        if hit(cfg.garbage_prob, "garbage"):
             kind = r.choice(GARBAGE_KINDS)
             self._schedule(now, out, self._garbage(data, kind), direction, None)
             self._count("garbage")
             self._count("garbage_" + kind)
-        if r.random() < cfg.wrong_token_prob:
+        if hit(cfg.wrong_token_prob, "wrong_token"):
             self._schedule(now, out, self._retoken(data), direction, None)
             self._count("wrong_token")
-        if r.random() < cfg.foreign_prob:
+        if hit(cfg.foreign_prob, "foreign"):
             copy = data if r.random() < 0.5 else self._retoken(data)
             self._schedule(now, self._foreign_sock, copy, direction, None)
             self._count("foreign")
-        if r.random() < cfg.loss:
+        if hit(cfg.loss, "dropped"):
             self._count("dropped")
             return
         delay = 0.0
-        if r.random() < cfg.delay_spike_prob:
+        if hit(cfg.delay_spike_prob, "delayed"):
             delay = r.uniform(*cfg.delay_spike_s)
             self._count("delayed")
-        elif r.random() < cfg.reorder_prob:
+        elif hit(cfg.reorder_prob, "held"):
             delay = cfg.reorder_hold_s
             self._count("held")
         self._schedule(now + delay, out, data, direction, index)
-        if r.random() < cfg.duplicate_prob:
+        if hit(cfg.duplicate_prob, "duplicated"):
             self._schedule(now + delay + r.uniform(*cfg.duplicate_delay_s), out, data, direction, None)
             self._count("duplicated")
 
