@@ -233,13 +233,17 @@ def claims(runs):
 LAMBDA_HIGH = 0.9  # "λ → 1" in the ablation claims: the seed-mean λ over the last 10 % of episodes at least this
 
 
-def _final(t3, cond, key):
-    """Seed-mean curve of ``key`` for ``cond``, averaged over the last 10 % of episodes (NaN if absent)."""
+def _final(t3, cond, key, upper=False):
+    """Seed-mean curve of ``key`` for ``cond``, averaged over the last 10 % of episodes (NaN if absent). With
+    ``upper``: the upper end of its 95 % band over seeds there (mean + half-width, each averaged over those
+    episodes; the mean alone where there is no spread, i.e. one seed)."""
     if cond not in t3["curves"]:
         return np.nan
-    _, m, _ = t3["curves"][cond][key]
+    _, m, h = t3["curves"][cond][key]
     k = max(1, len(m) // 10)
-    return float(np.nanmean(m[-k:]))
+    half = h[-k:]
+    extra = float(np.nanmean(half)) if upper and np.any(np.isfinite(half)) else 0.0
+    return float(np.nanmean(m[-k:])) + extra
 
 
 def ablation_claims(t3, stats):
@@ -286,17 +290,18 @@ def ablation_claims(t3, stats):
     # -HRG: the adversary's scale does not come back to the prior's with λ → 1
     name, rule = ("-HRG fails to move the adversary's scale back toward the prior",
                   f"holds if no_hrg's final λ ≥ {LAMBDA_HIGH}, its final disturbance scale (std of d) is more than "
-                  "twice the prior's (Nominal's, which samples the prior) and above Proposal's (HRG makes the "
-                  "difference); 'partly' if only the first two")
+                  "twice the prior's (Nominal's, which samples the prior) and above the upper end of Proposal's "
+                  "95 % band over seeds (HRG makes the difference); 'partly' if only the first two")
     if have("no_hrg") and have("nominal"):
         lam, sc, prior = (_final(t3, "no_hrg", "lambda"), _final(t3, "no_hrg", "dscale"),
                           _final(t3, "nominal", "dscale"))
         prop = _final(t3, "proposal", "dscale") if have("proposal") else np.nan
+        prop_hi = _final(t3, "proposal", "dscale", upper=True) if have("proposal") else np.nan
         wide = lam >= LAMBDA_HIGH and sc > 2 * prior
-        verdict = "holds" if wide and sc > prop else "partly" if wide else "does not hold"
+        verdict = "holds" if wide and sc > prop_hi else "partly" if wide else "does not hold"
         out.append((name, f"Tail3 no_hrg ({_source(t3, 'no_hrg')}): final λ {lam:.3f}, scale {sc:.3f}; "
                     f"prior (Nominal) {prior:.3f}, "
-                    f"Proposal {prop:.3f}", verdict, rule))
+                    f"Proposal {prop:.3f} (band up to {prop_hi:.3f})", verdict, rule))
     else:
         out.append((name, "no Tail3 `no_hrg` run (with Nominal for the prior's scale)", "not run", rule))
     # -MMB: λ drifts to 1, less robust than Proposal at the strongest disturbance

@@ -131,3 +131,24 @@ def test_an_ablation_run_on_another_machine_is_labelled_and_its_cpu_time_counted
     assert rr._source(runs["tail3"], "proposal") == "3 seeds, NVIDIA H100 80GB HBM3"
     text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
     assert "Total: 900 s of GPU time and 4000 s of CPU time in these runs." in text
+
+
+@pytest.mark.parametrize("hrg_scale, verdict", [(0.19, "partly"), (0.30, "holds"), (0.10, "does not hold")])
+def test_the_hrg_claim_needs_a_scale_above_proposals_band_not_a_tie_with_its_mean(hrg_scale, verdict):
+    # one -HRG seed against three Proposal seeds whose scales spread 0.15-0.23 (mean 0.19, 95 % band to ~0.29):
+    # equal to Proposal's mean is not "above Proposal's" (a 1-seed tie at the 4th digit once decided it)
+    rows = []
+    for e in range(1, 11):
+        for s, sc in enumerate((0.15, 0.19, 0.23)):
+            rows.append(dict(task="tail3", condition="proposal", seed=s, episode=e, score=1.0, gap=1.0, dscale=sc,
+                             **{"lambda": 1.0}))
+            rows.append(dict(task="tail3", condition="nominal", seed=s, episode=e, score=1.0, gap=1.0,
+                             dscale=0.066, **{"lambda": 0.0}))
+        rows.append(dict(task="tail3", condition="no_hrg", seed=0, episode=e, score=1.0, gap=1.0, dscale=hrg_scale,
+                         **{"lambda": 0.999}))
+    t3 = dict(dir="tail3", rows=rows, evals=[], summary={}, lam=report.lambda_table(rows),
+              curves=report.curves(rows), invocations=[])
+    out = {name: (evidence, v) for name, evidence, v, _ in rr.ablation_claims(t3, lambda *a: (np.nan, np.nan))}
+    evidence, v = out["-HRG fails to move the adversary's scale back toward the prior"]
+    assert v == verdict, evidence
+    assert "Proposal 0.190 (band up to 0.289)" in evidence
