@@ -297,8 +297,7 @@ class FaultProxy:
         index = self._arrivals[direction]
         self._arrivals[direction] += 1
         due = cfg.ensure_each_by is not None and sum(self._arrivals.values()) >= cfg.ensure_each_by
-        with self._lock:
-            done = dict(self._stats)
+        done = self.stats if due else None  # a copy, taken only once forcing is due
 
         def hit(prob: float, stat: str) -> bool:  # the draw is made either way
             return (r.random() < prob) or (due and prob > 0.0 and done[stat] == 0)
