@@ -500,9 +500,22 @@ def guarded_update(valid, skip_nonfinite: bool, grads, new, old):
     check changes the compiled program)."""
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves((grads, new))
               if jnp.issubdtype(x.dtype, jnp.inexact)]  # integer leaves (step counts) are finite
-    finite = jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
-    apply = valid & finite if skip_nonfinite else valid
+    finite = _unfused(jnp.all(jnp.stack(leaves))) if leaves else jnp.bool_(True)
+    apply = _unfused(valid & finite) if skip_nonfinite else valid
     return jax.tree.map(lambda n, o: jnp.where(apply, n, o), new, old), finite, apply
+
+
+def _unfused(pred):
+    """``pred`` (a boolean array) unchanged, computed once instead of once per consumer.
+
+    guarded_update's predicates are chains of cheap scalar operations over every leaf (the finiteness of each
+    gradient and each new value, with the small leaves' updates inlined), and XLA duplicates cheap producers into
+    every consumer's fusion: one ``where`` per parameter and optimizer-state leaf recomputed the whole chain once per
+    leaf. A ``log`` (an expensive operation for XLA's fusion, on the CPU and the GPU) is not duplicated into
+    consumers that broadcast it, so the chain is computed once. Measured on the CPU (tests' proposal learner, one
+    train step): 227k -> 36k operations in the optimized HLO, compile 141 s -> 30 s. Exact: log(1) = 0 and
+    log(0) = -inf."""
+    return jnp.log(pred.astype(jnp.float32)) > -1.0
 
 
 def _is_output_bias(path) -> bool:

@@ -36,20 +36,15 @@ def _stable(row):
 
 
 @pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
+def cache_dir():
+    """The session's persistent compilation cache (tests/conftest.py), also for the CLI's subprocess; matmul
+    precision as the CLI sets it while this module's tests run."""
     import jax
 
-    d = str(tmp_path_factory.mktemp("jax_cache"))
-    old = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-                                               "jax_persistent_cache_min_entry_size_bytes",
-                                               "jax_default_matmul_precision")}
-    jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    old = jax.config.jax_default_matmul_precision
     jax.config.update("jax_default_matmul_precision", "highest")  # what the CLI sets
-    yield d
-    for k, v in old.items():
-        jax.config.update(k, v)
+    yield os.environ["JAX_COMPILATION_CACHE_DIR"]
+    jax.config.update("jax_default_matmul_precision", old)
 
 
 class Robot:

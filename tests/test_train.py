@@ -28,14 +28,9 @@ VOLATILE = ("wall_collect_s", "wall_learn_s", "env_steps_per_s", "wall_policy_s"
 
 
 @pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    import jax
-
-    d = str(tmp_path_factory.mktemp("jax_cache"))
-    jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return d
+def cache_dir():
+    """The session's persistent compilation cache (tests/conftest.py), also for the tests' subprocesses."""
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 def _sweep(out, *extra, episodes=EPISODES):
