@@ -66,6 +66,7 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     jax.config.update("jax_default_matmul_precision", "highest")
+    jax.config.update("jax_enable_compilation_cache", False)  # every round compiles (JAX_COMPILATION_CACHE_DIR ignored)
     dev = jax.devices()[0]
     info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__, host=platform.node(),
                 cpu_count=os.cpu_count(), steps=args.steps, rounds=args.rounds)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run the benchmark scripts of issues 2-5 on the current machine and put their JSON/Markdown in OUTDIR.
 #   bash scripts/run_benchmarks.sh OUTDIR [part]
-#   part: train_step | mpc | env | episode | policy | kernel | all (default); kernel (and the device trace in
+#   part: train_step | guard | mpc | env | episode | policy | kernel | all (default); kernel (and the device trace in
 #   policy) only on a GPU
 # On the GPU machine (see ../shared/device/README.md) run it after installing the carried wheels.
 set -u
@@ -13,6 +13,9 @@ plat=$($py -c 'import jax; print(jax.devices()[0].platform)' 2>/dev/null)
 run() { echo "== $*"; "$@" 2>&1 | grep -v -i "warp" | tail -40; }
 if [[ $part == all || $part == train_step ]]; then
   run $py scripts/bench_train_step.py --agents 1 36 --steps 2000 --out "$out/bench_train_step_$plat.json"
+fi
+if [[ $part == all || $part == guard ]]; then
+  run $py scripts/bench_guard_fusion.py --agents 1 36 --steps 100 --rounds 2 --out "$out/bench_guard_fusion_$plat.json"
 fi
 if [[ $part == all || $part == mpc ]]; then
   run $py scripts/bench_mpc.py --out "$out/bench_mpc_$plat.json"
