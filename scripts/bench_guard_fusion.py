@@ -4,7 +4,8 @@ leaf's ``where``, which XLA duplicated per leaf), side by side in one run.
 
 Tail3 sizes (obs 26, action 4, disturbance 3), batch 32, the proposal learner; ``--agents`` vmapped agents with
 the nominal / full / proposal hypers, ``--steps`` train steps inside ``lax.scan`` (the replay's form). Each variant is
-compiled and timed ``--rounds`` times in alternation (A B A B ...); the table gives medians.
+compiled and timed ``--rounds`` times in alternation (A B A B ...); the table gives medians, and the largest
+difference between the variants' states after the same steps from the same state (float rounding only).
 
     python scripts/bench_guard_fusion.py [--agents 1 36] [--steps 200] [--rounds 2] [--out results/bench_guard_fusion_cpu.json]
 """
@@ -48,14 +49,15 @@ def one(agents: int, steps: int, variant: str) -> dict:
         compiled = lowered.compile()
         t2 = time.perf_counter()
         ops = sum(1 for line in compiled.as_text().splitlines() if re.match(r"\s+(ROOT )?%\S+ = ", line))
-        out = jax.block_until_ready(compiled(states, batches))  # warm-up
+        out = jax.block_until_ready(compiled(states, batches))  # warm-up; its state is compared between variants
+        final = [np.asarray(x) for x in jax.tree.leaves(out[0]) if jnp.issubdtype(x.dtype, jnp.inexact)]
         t3 = time.perf_counter()
         out = jax.block_until_ready(compiled(out[0], batches))
         t4 = time.perf_counter()
     finally:
         lira._unfused = VARIANTS["once"]
     return dict(agents=agents, variant=variant, lower_s=t1 - t0, compile_s=t2 - t1, hlo_ops=ops,
-                ms_per_step=1e3 * (t4 - t3) / steps, finite=bool(jnp.all(jnp.isfinite(out[1]))))
+                ms_per_step=1e3 * (t4 - t3) / steps, finite=bool(jnp.all(jnp.isfinite(out[1])))), final
 
 
 def main():
@@ -73,10 +75,15 @@ def main():
     runs = []
     for a in args.agents:
         for _ in range(args.rounds):
+            finals = []
             for v in VARIANTS:
-                r = one(a, args.steps, v)
-                print(r, flush=True)
+                r, final = one(a, args.steps, v)
+                finals.append(final)
                 runs.append(r)
+            # the same steps from the same state: the same values up to float rounding
+            runs[-1]["max_abs_state_diff_vs_once"] = max(float(np.max(np.abs(x.astype(np.float64) - y)))
+                                                         for x, y in zip(*finals))
+            print(runs[-2], runs[-1], sep="\n", flush=True)
     rows = []
     for a in args.agents:
         for v in VARIANTS:
@@ -84,18 +91,20 @@ def main():
             rows.append(dict(agents=a, variant=v, hlo_ops=rs[0]["hlo_ops"],
                              compile_s=float(np.median([r["compile_s"] for r in rs])),
                              ms_per_step=float(np.median([r["ms_per_step"] for r in rs])),
-                             finite=all(r["finite"] for r in rs)))
+                             finite=all(r["finite"] for r in rs),
+                             max_abs_state_diff=max(r.get("max_abs_state_diff_vs_once", 0.0) for r in rs)))
     md = [f"# guarded_update's predicates computed once vs per leaf ({info['device_kind']}, {info['platform']}, "
           f"jax {info['jax']}, {info['cpu_count']} CPU cores)", "",
           f"Tail3 sizes, batch 32, the proposal learner, {args.steps} train steps in lax.scan; medians of "
           f"{args.rounds} alternating rounds (scripts/bench_guard_fusion.py).", "",
-          "| agents | predicates | optimized HLO ops | compile s | ms / train step | compile ratio | speed ratio |",
-          "|---|---|---|---|---|---|---|"]
+          "| agents | predicates | optimized HLO ops | compile s | ms / train step | compile ratio | speed ratio | "
+          "max abs state difference |",
+          "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         base = next(b for b in rows if b["agents"] == r["agents"] and b["variant"] != "once")
         md.append(f"| {r['agents']} | {r['variant']} | {r['hlo_ops']:,} | {r['compile_s']:.1f} | "
                   f"{r['ms_per_step']:.2f} | {base['compile_s'] / r['compile_s']:.2f} | "
-                  f"{base['ms_per_step'] / r['ms_per_step']:.2f} |")
+                  f"{base['ms_per_step'] / r['ms_per_step']:.2f} | {r['max_abs_state_diff']:.1e} |")
     write_results(args.out or f"results/bench_guard_fusion_{dev.platform}.json", dict(info=info, rows=rows, runs=runs), md)
 
 
