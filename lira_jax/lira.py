@@ -512,9 +512,9 @@ def _unfused(pred):
     gradient and each new value, with the small leaves' updates inlined), and XLA duplicates cheap producers into
     every consumer's fusion: one ``where`` per parameter and optimizer-state leaf recomputed the whole chain once per
     leaf. A ``log`` (an expensive operation for XLA's fusion, on the CPU and the GPU) is not duplicated into
-    consumers that broadcast it, so the chain is computed once. Measured on the CPU (tests' proposal learner, one
-    train step): 227k -> 36k operations in the optimized HLO, compile 141 s -> 30 s. Exact: log(1) = 0 and
-    log(0) = -inf."""
+    consumers that broadcast it, so the chain is computed once. Measured on the CPU (scripts/bench_guard_fusion.py,
+    Tail3 sizes): 219-222k -> 27-31k operations in the optimized HLO, compile 5.3-5.5x and steps 1.07-1.28x faster.
+    Exact: log(1) = 0 and log(0) = -inf."""
     return jnp.log(pred.astype(jnp.float32)) > -1.0
 
 
