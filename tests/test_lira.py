@@ -352,3 +352,16 @@ def test_a_nonfinite_step_is_skipped_and_counted_and_finite_steps_are_unchanged(
     np.testing.assert_array_equal(sv.step, [2, 1])
     with pytest.raises(ValueError, match="skip_nonfinite"):
         lira.preset("proposal", OBS, ACT, DIST, skip_nonfinite=1)
+
+
+def test_the_guards_predicate_is_computed_once_not_per_leaf(shared):
+    """guarded_update's finiteness predicate reaches every leaf's select as one computed value: the optimized
+    program checks each gradient and new value about once. Before 20a66ad XLA inlined the predicate's chain into
+    each leaf's fusion (10,457 is-finite operations for this learner's 190 leaves, 219k operations in all
+    at the Tail3 sizes, and a compile 5x slower)."""
+    L, _ = shared
+    st = L.init(jax.random.key(0), _hyper("proposal"))
+    hlo = jax.jit(L.train_step).lower(st, _batch(jax.random.key(1))).compile().as_text()
+    checks = hlo.count(" is-finite(")
+    leaves = sum(1 for x in jax.tree.leaves((st.params, st.opt_state)) if jnp.issubdtype(x.dtype, jnp.inexact))
+    assert 0 < checks <= 3 * leaves, (checks, leaves)
