@@ -2,8 +2,8 @@
 
 One persistent JAX compilation cache for the whole session (the xdist workers and the tests' subprocesses
 inherit it through the environment): many tests compile the same programs (the smoke preset's episode, training
-and evaluation steps), which is most of a small CPU sweep's time (measured: a 4-agent, 2-episode smoke sweep takes
-117 s with an empty cache and 26 s with a warm one). Every test still runs all of its steps; only XLA's compile of
+and evaluation steps), which is most of a small CPU sweep's time (measured before 20a66ad: a 4-agent, 2-episode smoke
+sweep took 117 s with an empty cache and 26 s with a warm one). Every test still runs all of its steps; only XLA's compile of
 a program already compiled in this session is skipped. The cache starts empty on every run (a fresh temporary
 directory, removed at the end); set ``JAX_COMPILATION_CACHE_DIR`` yourself to keep one between runs.
 """

@@ -36,14 +36,14 @@ def _stable(row):
 
 
 @pytest.fixture(scope="module")
-def cache_dir():
-    """The session's persistent compilation cache (tests/conftest.py), also for the CLI's subprocess; matmul
-    precision as the CLI sets it while this module's tests run."""
+def cli_matmul_precision():
+    """Matmul precision as the CLI sets it while this module's tests run (so the in-process loop compiles the
+    CLI subprocess's programs into the session's compilation cache, tests/conftest.py)."""
     import jax
 
     old = jax.config.jax_default_matmul_precision
     jax.config.update("jax_default_matmul_precision", "highest")  # what the CLI sets
-    yield os.environ["JAX_COMPILATION_CACHE_DIR"]
+    yield
     jax.config.update("jax_default_matmul_precision", old)
 
 
@@ -86,7 +86,7 @@ class Robot:
 
 
 @pytest.fixture(scope="module")
-def loop(cache_dir):
+def loop(cli_matmul_precision):
     from lira_jax.quadruped import host as H
 
     return H.HostLoop(H.HostConfig(episodes=EPISODES, episode_length=LENGTH, lockstep=True, **TINY), log=None)
@@ -352,15 +352,14 @@ sys.exit(code)
 """
 
 
-def test_cli_ctrl_c_resume_and_no_torch(cache_dir, loop, reference_run, tmp_path):
+def test_cli_ctrl_c_resume_and_no_torch(loop, reference_run, tmp_path):
     """The CLI in a subprocess (nothing tries to import torch): SIGINT after two episodes -> ESTOP, exit 130,
     checkpoint of the last complete episode; --resume finishes the run."""
     from lira_jax.train import read_jsonl
 
     out = str(tmp_path / "cli")
     port = _free_port()
-    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache_dir, PYTHONPATH=ROOT,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)  # with the session's compilation cache
     server = subprocess.Popen([sys.executable, "-m", "envs.quadruped_sim", "--port", str(port), "--mode", "lockstep"],
                               cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

@@ -27,12 +27,6 @@ SMOKE_ARGS = ["--preset", "smoke", "--conditions", "nominal,proposal", "--no-pro
 VOLATILE = ("wall_collect_s", "wall_learn_s", "env_steps_per_s", "wall_policy_s", "wall_env_s")
 
 
-@pytest.fixture(scope="module")
-def cache_dir():
-    """The session's persistent compilation cache (tests/conftest.py), also for the tests' subprocesses."""
-    return os.environ["JAX_COMPILATION_CACHE_DIR"]
-
-
 def _sweep(out, *extra, episodes=EPISODES):
     from lira_jax import sweep
 
@@ -64,7 +58,7 @@ def _final_params(out):
 
 
 @pytest.fixture(scope="module")
-def reference_run(tmp_path_factory, cache_dir):
+def reference_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("ref")
     summary = _sweep(out)
     return out, summary
@@ -106,7 +100,7 @@ def test_smoke_end_to_end(reference_run):
     assert "tail3/main" in summary and summary["tail3/main"]["agents"] == agents
 
 
-def test_existing_run_needs_resume_and_config_must_match(reference_run, cache_dir):
+def test_existing_run_needs_resume_and_config_must_match(reference_run):
     from lira_jax.checkpoint import ConfigMismatchError
     from lira_jax.train import RunExistsError
 
@@ -117,7 +111,7 @@ def test_existing_run_needs_resume_and_config_must_match(reference_run, cache_di
         _sweep(out, "--resume", "--seed", "7", "--no-eval", "--no-report")
 
 
-def test_resume_equals_uninterrupted(reference_run, tmp_path, cache_dir):
+def test_resume_equals_uninterrupted(reference_run, tmp_path):
     ref_out, _ = reference_run
     out = tmp_path / "resumed"
     shutil.copytree(ref_out, out)
@@ -139,7 +133,7 @@ def test_resume_equals_uninterrupted(reference_run, tmp_path, cache_dir):
         np.testing.assert_array_equal(a, b)
 
 
-def test_extend_a_finished_run(reference_run, tmp_path, cache_dir):
+def test_extend_a_finished_run(reference_run, tmp_path):
     """--resume with more --episodes continues a finished run (the buffer grows)."""
     ref_out, _ = reference_run
     out = tmp_path / "extended"
@@ -151,7 +145,7 @@ def test_extend_a_finished_run(reference_run, tmp_path, cache_dir):
     assert all(r["train_steps"] == math.ceil(16 * (EPISODES + 1) / 32) for r in rows[2 * EPISODES:])
 
 
-def test_an_agent_trains_and_tests_the_same_alone_as_in_its_group(reference_run, tmp_path, cache_dir):
+def test_an_agent_trains_and_tests_the_same_alone_as_in_its_group(reference_run, tmp_path):
     """Every random number of an agent derives from its own label (task, condition, seed): proposal run
     alone draws the same initial states, planner samples, exploration, disturbances and replay order as in
     the nominal+proposal group, so its numbers agree to float rounding (XLA's arithmetic differs in the last
@@ -178,14 +172,12 @@ def test_an_agent_trains_and_tests_the_same_alone_as_in_its_group(reference_run,
 
 
 @pytest.mark.slow
-def test_kill_then_resume(reference_run, tmp_path, cache_dir):
+def test_kill_then_resume(reference_run, tmp_path):
     """SIGKILL a sweep mid-run: the metrics file parses line by line; --resume completes the run and
     gives the uninterrupted run's numbers."""
     ref_out, _ = reference_run
     out = tmp_path / "killed"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache_dir,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-               PYTHONPATH=ROOT)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)  # with the session's compilation cache
     cmd = [sys.executable, "-m", "lira_jax.sweep", *SMOKE_ARGS, "--out", str(out), "--episodes", str(EPISODES),
            "--no-eval", "--no-report"]
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -211,7 +203,7 @@ def test_kill_then_resume(reference_run, tmp_path, cache_dir):
         np.testing.assert_array_equal(a, b)
 
 
-def test_tensorboard_scalars(tmp_path, cache_dir):
+def test_tensorboard_scalars(tmp_path):
     pytest.importorskip("tensorboardX")
     out = tmp_path / "tb"
     _sweep(out, "--tensorboard", "--no-eval", "--no-report", episodes=1)
@@ -254,7 +246,7 @@ def test_gap_exclude_part_names_become_each_tasks_indices():
         assert sweep.gap_exclude_indices(task, "none") == ()
 
 
-def test_set_overrides_a_field_of_every_condition_and_is_part_of_the_fingerprint(tmp_path, cache_dir):
+def test_set_overrides_a_field_of_every_condition_and_is_part_of_the_fingerprint(tmp_path):
     """--set lam=0.0 on Nominal: the prior adversary with λ fixed to 0 (the paper's lower bound of ρ: the RNF
     is learned at the nominal noise). The override reaches the agents, is recorded, and a resume with another
     value is refused."""
@@ -271,7 +263,7 @@ def test_set_overrides_a_field_of_every_condition_and_is_part_of_the_fingerprint
                episodes=2)
 
 
-def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path, cache_dir):
+def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path):
     """--time-limit stops after the running episode with a checkpoint (exit code 3); --resume finishes it."""
     from lira_jax import sweep
 
@@ -290,7 +282,7 @@ def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path, cache_dir):
     assert len(inv) == 2 and all(r["wall_s"] > 0 for r in inv)
 
 
-def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path, cache_dir):
+def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path):
     """With too little time left for --eval-reserve the finished run stops (exit 3) before evaluating;
     --resume then evaluates without training again, and the results equal the uninterrupted run's."""
     from lira_jax import sweep
@@ -314,8 +306,7 @@ def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path, c
     assert e.value.code == 2
 
 
-def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_train(reference_run, tmp_path,
-                                                                                    cache_dir, capsys):
+def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_train(reference_run, tmp_path, capsys):
     """scripts/slim_run.py: the copy drops the buffers and optimizer states; --resume on it evaluates and
     reports without training, with the full run's test returns; asking it for more episodes is refused."""
     ref_out, _ = reference_run
@@ -350,7 +341,7 @@ def test_an_evaluation_only_copy_evaluates_like_the_full_run_and_refuses_to_trai
 
 
 @pytest.mark.parametrize("rel, ok", [(1e-9, True), (1e-3, False)])
-def test_a_run_resumes_with_its_own_normalization_across_machines(reference_run, tmp_path, cache_dir, monkeypatch,
+def test_a_run_resumes_with_its_own_normalization_across_machines(reference_run, tmp_path, monkeypatch,
                                                                  rel, ok):
     """The normalization statistics come from a MuJoCo simulation whose last digits differ between CPUs: another
     machine's values (here: ours × (1 + 1e-9)) resume the run with the checkpoint's values; values 1e-3 apart are
@@ -495,7 +486,7 @@ def test_host_driver_spin_wait_gives_the_same_episode_and_bad_modes_are_refused(
         train.TrainConfig(host_wait="x")
 
 
-def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tmp_path, cache_dir):
+def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tmp_path):
     """``--replay-unroll`` (lax.scan unroll of the replay) runs the same minibatch steps in the same order:
     three episodes of collection and replay (chunks of 4 minibatches, not a multiple of 3) give the same
     parameters and metrics up to float32 rounding (the unrolled program is compiled, and so rounded, differently:
