@@ -54,10 +54,47 @@ def load_runs(dirs):
         r["evals"] += evals
         r["invocations"] += invocations
     # a run trained but not yet evaluated (its machine was taken back first) has no eval records
-    return {task: dict(dir=", ".join(r["dirs"]), rows=r["rows"], evals=r["evals"],
-                       summary=report.eval_summary(r["evals"]) or {}, lam=report.lambda_table(r["rows"]),
-                       curves=report.curves(r["rows"]), invocations=r["invocations"])
+    return {task: dict(dir=", ".join(r["dirs"]), rows=r["rows"], evals=r["evals"], **_summaries(r["evals"]),
+                       lam=report.lambda_table(r["rows"]), curves=report.curves(r["rows"]),
+                       invocations=r["invocations"])
             for task, r in raw.items()}
+
+
+PAPER_CONDITIONS = ("nominal", "full", "proposal")  # Table "performance"
+ABLATIONS = ("no_lira", "no_rnf", "no_hrg", "no_mmb")  # Fig. "ablation_summary", each against Proposal
+
+
+def _eval_subset(evals, conditions):
+    """The eval records restricted to the agents of ``conditions`` (records with none of them are left out)."""
+    out = []
+    for ev in evals:
+        keep = [i for i, lab in enumerate(ev["labels"]) if lab["condition"] in conditions]
+        if keep:
+            out.append(dict(ev, labels=[ev["labels"][i] for i in keep],
+                            returns={n: np.asarray(r)[keep] for n, r in ev["returns"].items()}))
+    return out
+
+
+def _summaries(evals):
+    """``summary``: every condition's test statistics (``iqm``, ``stats``: per condition, whatever else was run)
+    with the eq:metric (``metric``, ``metric_stats``) of the paper's three conditions alone, as in Table
+    "performance"; ``ablation_summary``: the eq:metric of Proposal and the ablations, as in Fig. "ablation_summary".
+    eq:metric subtracts the best nominal score over all the conditions it is computed over, so an ablation run
+    beside the main ones must not move the table's numbers."""
+    from lira_jax import report
+
+    summary = report.eval_summary(evals) or {}
+    for key in ("metric", "metric_stats"):
+        summary.pop(key, None)
+    main = report.eval_summary(_eval_subset(evals, PAPER_CONDITIONS)) or {}
+    summary.update({k: main[k] for k in ("metric", "metric_stats") if k in main})
+    ablation = report.eval_summary(_eval_subset(evals, ("proposal",) + ABLATIONS)) or {}
+    return dict(summary=summary, ablation_summary=ablation)
+
+
+def _models(run, cond):
+    """How many models of ``cond`` were tested (0 if none)."""
+    return len(run["summary"].get("iqm", {}).get(cond, {}).get("nominal", []))
 
 
 TASKS = ("tail2", "tail3", "tail4")
@@ -231,6 +268,12 @@ def claims(runs):
 
 
 LAMBDA_HIGH = 0.9  # "λ → 1" in the ablation claims: the seed-mean λ over the last 10 % of episodes at least this
+MIN_MODELS = 3  # the least number of tested models of each condition for an eq:metric comparison between them
+
+
+def _half(h):
+    """A 95 % half-width, 0 where there is none (one model: ``robust_stat`` gives NaN)."""
+    return float(h) if np.isfinite(h) else 0.0
 
 
 def _final(t3, cond, key, upper=False):
@@ -255,22 +298,46 @@ def ablation_claims(t3, stats):
     ablations = [c for c in ("proposal", "no_lira", "no_rnf", "no_hrg", "no_mmb") if have(c)]
     # -LiRA: the worst performance, a too conservative policy
     name, rule = ("-LiRA (no_lira) is the most conservative",
-                  "holds if no_lira has the lowest eq:metric of Proposal and the ablations run, its 95 % interval "
-                  "below every other mean; 'partly' if only its mean is the lowest, or only its nominal-noise test "
-                  "score; needs test results of no_lira and of Proposal or another ablation")
-    metric = t3["summary"].get("metric_stats", {}) if t3 else {}
-    tested = [c for c in ablations if c in metric and np.isfinite(metric[c][0])]
+                  f"with the same number (at least {MIN_MODELS}) of tested models of each condition compared: holds "
+                  "if no_lira has the "
+                  "lowest eq:metric of Proposal and the ablations tested (computed over those alone, as in Fig. "
+                  "\"ablation_summary\"), its 95 % interval below every other mean; 'partly' if only its mean is the "
+                  "lowest, or only its nominal-noise test score. Otherwise the eq:metric is not compared (it "
+                  "subtracts each condition's best nominal score over its own models, which favours the condition "
+                  "with fewer models): holds if no_lira's test score lies below every other tested "
+                  "condition's 95 % interval on all three disturbances (a single model has no interval of its own), "
+                  "'partly' if it is the lowest on at least one; needs test results of no_lira and of Proposal or "
+                  "another ablation")
+    tested = [c for c in ablations if _models(t3, c) > 0] if t3 else []
     if "no_lira" in tested and len(tested) >= 2:
-        ms = {c: metric[c] for c in tested}
-        nom = {c: stats("tail3", c, "nominal")[0] for c in tested}
-        m, h = ms["no_lira"]
-        lowest = min(ms, key=lambda c: ms[c][0]) == "no_lira"
-        clear = lowest and all(m + h < v[0] for c, v in ms.items() if c != "no_lira")
-        nom_lowest = all(np.isfinite(list(nom.values()))) and min(nom, key=nom.get) == "no_lira"
-        verdict = "holds" if clear else "partly" if lowest or nom_lowest else "does not hold"
-        out.append((name, "Tail3 eq:metric: "
-                    + ", ".join(f"{c} {_fmt(*v)} ({_source(t3, c)})" for c, v in ms.items())
-                    + "; nominal-noise test score: " + ", ".join(f"{c} {v:.0f}" for c, v in nom.items()), verdict, rule))
+        src = ", ".join(f"{c} ({_source(t3, c)})" for c in tested)
+        counts = {_models(t3, c) for c in tested}
+        if len(counts) == 1 and min(counts) >= MIN_MODELS:
+            metric = t3["ablation_summary"]["metric_stats"]
+            ms = {c: metric[c] for c in tested}
+            nom = {c: stats("tail3", c, "nominal")[0] for c in tested}
+            m, h = ms["no_lira"]
+            lowest = min(ms, key=lambda c: ms[c][0]) == "no_lira"
+            clear = lowest and all(m + h < v[0] for c, v in ms.items() if c != "no_lira")
+            nom_lowest = all(np.isfinite(list(nom.values()))) and min(nom, key=nom.get) == "no_lira"
+            verdict = "holds" if clear else "partly" if lowest or nom_lowest else "does not hold"
+            ev = ("Tail3 eq:metric: " + ", ".join(f"{c} {_fmt(*v)}" for c, v in ms.items())
+                  + "; nominal-noise test score: " + ", ".join(f"{c} {v:.0f}" for c, v in nom.items()))
+        else:
+            dists = ("nominal", "brownian3", "brownian6")
+            sc = {c: [stats("tail3", c, d) for d in dists] for c in tested}
+            mine = sc["no_lira"]
+            below = all(mine[i][0] + _half(mine[i][1]) < v[i][0] - _half(v[i][1])
+                        for c, v in sc.items() if c != "no_lira" for i in range(3))
+            lowest = any(min(sc, key=lambda c: sc[c][i][0]) == "no_lira" for i in range(3))
+            verdict = "holds" if below else "partly" if lowest else "does not hold"
+            ev = ("Tail3 test scores (nominal, k=3, k=6): " + "; ".join(
+                f"{c} " + ", ".join(_fmt(*x) for x in v) for c, v in sc.items())
+                + " (unequal numbers of models: eq:metric not compared)")
+        if t3 and _models(t3, "full") > 0:  # -LiRA is Full plus the prior's regularization (the paper)
+            ev += "; Full (not an ablation): " + ", ".join(_fmt(*stats("tail3", "full", d)) for d in
+                                                           ("nominal", "brownian3", "brownian6"))
+        out.append((name, f"{ev}; from {src}", verdict, rule))
     else:
         out.append((name, "no test results of a Tail3 `no_lira` run beside Proposal or another ablation",
                     "not run", rule))
@@ -307,12 +374,13 @@ def ablation_claims(t3, stats):
     # -MMB: λ drifts to 1, less robust than Proposal at the strongest disturbance
     name, rule = ("-MMB drifts to λ → 1 and is less robust at the strongest disturbance",
                   f"holds if no_mmb's final λ ≥ {LAMBDA_HIGH} and its k = 6 test score is below Proposal's by more "
-                  "than the larger of their 95 % half-widths; 'partly' if one of the two; needs both test results")
+                  "than the larger of their 95 % half-widths (a single model has no interval of its own: 0); 'partly' if one "
+                  "of the two; needs both test results")
     k6, k6p = ((stats("tail3", c, "brownian6") if t3 and c in t3["summary"].get("stats", {}) else (np.nan, np.nan))
                for c in ("no_mmb", "proposal"))
     if have("no_mmb") and have("proposal") and np.isfinite(k6[0]) and np.isfinite(k6p[0]):
         lam = _final(t3, "no_mmb", "lambda")
-        less_robust = k6p[0] - k6[0] > max(k6[1], k6p[1])
+        less_robust = k6p[0] - k6[0] > max(_half(k6[1]), _half(k6p[1]))
         n = int(lam >= LAMBDA_HIGH) + int(less_robust)
         verdict = "holds" if n == 2 else "partly" if n == 1 else "does not hold"
         out.append((name, f"Tail3 no_mmb ({_source(t3, 'no_mmb')}): final λ {lam:.3f}, k=6 test score {_fmt(*k6)} "
@@ -357,9 +425,10 @@ def write(runs, out_path, notes_path):
             lines += [f"**{t}**: trained ({max(x['episode'] for x in r['rows'])} episodes), not yet evaluated.", ""]
             continue
         names = list(next(iter(st.values())))
-        lines += [f"**{t}**", "", "| condition | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        lines += [f"**{t}**", "", "| condition | models | " + " | ".join(names) + " |",
+                  "|---|---|" + "---|" * len(names)]
         for c in st:
-            lines.append(f"| {c} | " + " | ".join(_fmt(*st[c][n]) for n in names) + " |")
+            lines.append(f"| {c} | {_source(r, c)} | " + " | ".join(_fmt(*st[c][n]) for n in names) + " |")
         lines.append("")
     lines += ["## Claims", "", "| claim | our evidence | verdict | rule |", "|---|---|---|---|"]
     for claim, ev, verdict, rule in claims(runs):

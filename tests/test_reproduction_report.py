@@ -152,3 +152,101 @@ def test_the_hrg_claim_needs_a_scale_above_proposals_band_not_a_tie_with_its_mea
     evidence, v = out["-HRG fails to move the adversary's scale back toward the prior"]
     assert v == verdict, evidence
     assert "Proposal 0.190 (band up to 0.289)" in evidence
+
+
+def _write_eval(group, task, scores, trials=4):
+    """An eval.json for ``group``: ``scores[condition]`` = one (nominal, k=3, k=6) test return per model (every trial
+    of a model the same, so its IQM is that number)."""
+    import json
+
+    labels, returns = [], {d: [] for d in DISTS}
+    for c, models in scores.items():
+        for s, vals in enumerate(models):
+            labels.append(dict(task=task, condition=c, seed=s))
+            for d, v in zip(DISTS, vals):
+                returns[d].append([float(v)] * trials)
+    with open(os.path.join(group, "eval.json"), "w") as f:
+        json.dump(dict(labels=labels, returns=returns, trials=trials, episode_length=10, timing={}), f)
+
+
+def _main_and_ablation(tmp_path, ablation, ablation_scores, main_scores=None):
+    """A Tail3 run of the paper's three conditions (5 models each) and a 1-model ablation run, both evaluated.
+    Proposal's robust statistics (the middle three of five): nominal 150 ± 12.4, k=3 120 ± 12.4, k=6 95 ± 7.5."""
+    main_scores = main_scores or {
+        "nominal": [(200, 150, 120), (210, 160, 130), (190, 140, 110), (205, 155, 125), (195, 145, 115)],
+        "full": [(-2, -2, -4), (-1, -3, -5), (-3, -1, -3), (-2, -2, -4), (-2, -2, -4)],
+        "proposal": [(150, 120, 100), (160, 110, 90), (140, 130, 95), (155, 115, 92), (145, 125, 98)]}
+    gpu, cpu = tmp_path / "gpu" / "tail3", tmp_path / "cpu" / "tail3"
+    _write_group(str(gpu / "main"), "tail3", "nominal", seeds=5, episodes=10)
+    with open(gpu / "main" / "metrics.jsonl", "a") as f:  # the other two conditions' rows in the same group
+        import json
+        for c in ("full", "proposal"):
+            for s in range(5):
+                for e in range(1, 11):
+                    f.write(json.dumps(dict(task="tail3", condition=c, seed=s, episode=e, score=1.0, gap=1.5,
+                                            dscale=0.5, **{"lambda": 0.95})) + "\n")
+    _write_eval(str(gpu / "main"), "tail3", main_scores)
+    _write_group(str(cpu / ablation), "tail3", ablation, seeds=1, episodes=10)
+    _write_eval(str(cpu / ablation), "tail3", {ablation: ablation_scores})
+    return [str(gpu), str(cpu)]
+
+
+def test_an_ablation_beside_the_main_run_does_not_move_table_performance(tmp_path):
+    # eq:metric subtracts the best nominal score over the conditions it is computed over: an ablation model with a
+    # higher nominal score than every main model would lower all three rows if it were included
+    dirs = _main_and_ablation(tmp_path, "no_lira", [(400, 20, 10)])
+    main_only = rr.load_runs(dirs[:1])["tail3"]["summary"]["metric_stats"]
+    t3 = rr.load_runs(dirs)["tail3"]
+    assert set(main_only) == {"nominal", "full", "proposal"}
+    np.testing.assert_array_equal([t3["summary"]["metric_stats"][c] for c in main_only], list(main_only.values()))
+    # ... which the same evals through report.eval_summary, all conditions together, would have done
+    together = report.eval_summary(t3["evals"])["metric_stats"]
+    assert all(together[c][0] < main_only[c][0] - 100 for c in main_only)
+    assert t3["summary"]["stats"]["no_lira"]["nominal"][0] == 400  # its test returns are still reported
+    assert set(t3["ablation_summary"]["metric_stats"]) == {"proposal", "no_lira"}
+    text = open(rr.write({"tail3": t3}, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    assert "| no_lira | 1 seed | 400 | 20 | 10 |" in text
+
+
+@pytest.mark.parametrize("scores, verdict", [((-10, -12, -15), "holds"),  # below Proposal's interval everywhere
+                                             ((145, 100, 60), "partly"),  # the lowest at k = 3 and k = 6 only
+                                             ((300, 200, 150), "does not hold")])
+def test_one_no_lira_seed_is_judged_on_its_test_scores_not_on_eq_metric(tmp_path, scores, verdict):
+    t3 = rr.load_runs(_main_and_ablation(tmp_path, "no_lira", [scores]))["tail3"]
+
+    def stats(task, cond, dist):
+        return tuple(t3["summary"]["stats"][cond][dist])
+
+    out = {name: (evidence, v) for name, evidence, v, _ in rr.ablation_claims(t3, stats)}
+    evidence, v = out["-LiRA (no_lira) is the most conservative"]
+    assert v == verdict, evidence
+    assert "eq:metric not compared" in evidence and "no_lira (1 seed)" in evidence and "Full (not an ablation)" in evidence
+
+
+def test_no_lira_with_as_many_models_as_proposal_is_judged_on_eq_metric(tmp_path):
+    dirs = _main_and_ablation(tmp_path, "no_lira", [(-10, -12, -15)])
+    t3 = rr.load_runs(dirs[:1])["tail3"]
+    for r in t3["rows"]:  # relabel Full as -LiRA: five models each of Proposal and no_lira
+        r["condition"] = "no_lira" if r["condition"] == "full" else r["condition"]
+    for ev in t3["evals"]:
+        for lab in ev["labels"]:
+            lab["condition"] = "no_lira" if lab["condition"] == "full" else lab["condition"]
+    t3.update(rr._summaries(t3["evals"]), curves=report.curves(t3["rows"]))
+    out = {name: (evidence, v) for name, evidence, v, _ in rr.ablation_claims(
+        t3, lambda task, c, d: tuple(t3["summary"]["stats"][c][d]))}
+    evidence, v = out["-LiRA (no_lira) is the most conservative"]
+    assert v == "holds" and evidence.startswith("Tail3 eq:metric: proposal"), evidence
+
+
+def test_one_no_mmb_seed_has_no_interval_of_its_own_in_the_k6_comparison(tmp_path):
+    # Proposal's k = 6: 95 ± 7.5; one -MMB model at 70 is below it by more than that (with a NaN half-width of its
+    # own, the comparison was always False before)
+    t3 = rr.load_runs(_main_and_ablation(tmp_path, "no_mmb", [(180, 120, 70)]))["tail3"]
+    for r in t3["rows"]:  # every row of this fake run has λ 0.6 or 0.95; -MMB's λ → 1 is the claim's other half
+        if r["condition"] == "no_mmb":
+            r["lambda"] = 0.999
+    t3["curves"] = report.curves(t3["rows"])
+    out = {name: (evidence, v) for name, evidence, v, _ in rr.ablation_claims(
+        t3, lambda task, c, d: tuple(t3["summary"]["stats"][c][d]))}
+    evidence, v = out["-MMB drifts to λ → 1 and is less robust at the strongest disturbance"]
+    assert v == "holds", evidence
