@@ -467,7 +467,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2",
                                                   "results/paper1_cpu/no_rnf_200/tail3",
-                                                  "results/paper1_cpu/no_hrg_200/tail3"])
+                                                  "results/paper1_cpu/no_hrg_200/tail3",
+                                                  "results/paper1_cpu/no_lira_200/tail3"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
     ap.add_argument("--notes", default="docs/reproduction_notes.md")
     args = ap.parse_args()
