@@ -62,6 +62,7 @@ def load_runs(dirs):
 
 PAPER_CONDITIONS = ("nominal", "full", "proposal")  # Table "performance"
 ABLATIONS = ("no_lira", "no_rnf", "no_hrg", "no_mmb")  # Fig. "ablation_summary", each against Proposal
+DISTURBANCES = ("nominal", "brownian3", "brownian6")  # the test disturbances, as named in eval.json
 
 
 def _eval_subset(evals, conditions):
@@ -169,7 +170,7 @@ def claims(runs):
     # 1. Nominal degrades as the disturbance grows
     res = []
     for t in (t for t in tested if "nominal" in runs[t]["summary"]["stats"]):
-        v = [stats(t, "nominal", d)[0] for d in ("nominal", "brownian3", "brownian6")]
+        v = [stats(t, "nominal", d)[0] for d in DISTURBANCES]
         drop = 1 - v[2] / v[0] if v[0] > 0 else np.nan
         verdict = "holds" if v[0] > v[1] > v[2] and drop > 0.2 else ("partly" if v[0] > v[2] else "does not hold")
         lost = f"{100 * drop:.1f} %" if np.isfinite(drop) else "n/a (nominal score ≤ 0)"
@@ -181,7 +182,7 @@ def claims(runs):
     res = []
     for t in (t for t in tested if "full" in runs[t]["summary"]["stats"]):
         st = runs[t]["summary"]["stats"]
-        f = [stats(t, "full", d)[0] for d in ("nominal", "brownian3", "brownian6")]
+        f = [stats(t, "full", d)[0] for d in DISTURBANCES]
         others = [stats(t, c, "nominal")[0] for c in ("nominal", "proposal") if c in st]
         fr = [r for r in runs[t]["rows"] if r["condition"] == "full"]
         if not others or not fr:  # nothing to call it conservative against, or no training rows (a partial merge)
@@ -295,7 +296,7 @@ def ablation_claims(t3, stats):
     ``stats(task, cond, disturbance)`` -> (robust mean, half-width) of the test returns."""
     out = []
     have = (lambda c: bool(t3) and c in t3["curves"])
-    ablations = [c for c in ("proposal", "no_lira", "no_rnf", "no_hrg", "no_mmb") if have(c)]
+    ablations = [c for c in ("proposal",) + ABLATIONS if have(c)]
     # -LiRA: the worst performance, a too conservative policy
     name, rule = ("-LiRA (no_lira) is the most conservative",
                   f"with the same number (at least {MIN_MODELS}) of tested models of each condition compared: holds "
@@ -324,8 +325,7 @@ def ablation_claims(t3, stats):
             ev = ("Tail3 eq:metric: " + ", ".join(f"{c} {_fmt(*v)}" for c, v in ms.items())
                   + "; nominal-noise test score: " + ", ".join(f"{c} {v:.0f}" for c, v in nom.items()))
         else:
-            dists = ("nominal", "brownian3", "brownian6")
-            sc = {c: [stats("tail3", c, d) for d in dists] for c in tested}
+            sc = {c: [stats("tail3", c, d) for d in DISTURBANCES] for c in tested}
             mine = sc["no_lira"]
             below = all(mine[i][0] + _half(mine[i][1]) < v[i][0] - _half(v[i][1])
                         for c, v in sc.items() if c != "no_lira" for i in range(3))
@@ -335,8 +335,7 @@ def ablation_claims(t3, stats):
                 f"{c} " + ", ".join(_fmt(*x) for x in v) for c, v in sc.items())
                 + " (unequal numbers of models: eq:metric not compared)")
         if t3 and _models(t3, "full") > 0:  # -LiRA is Full plus the prior's regularization (the paper)
-            ev += "; Full (not an ablation): " + ", ".join(_fmt(*stats("tail3", "full", d)) for d in
-                                                           ("nominal", "brownian3", "brownian6"))
+            ev += "; Full (not an ablation): " + ", ".join(_fmt(*stats("tail3", "full", d)) for d in DISTURBANCES)
         out.append((name, f"{ev}; from {src}", verdict, rule))
     else:
         out.append((name, "no test results of a Tail3 `no_lira` run beside Proposal or another ablation",

@@ -83,15 +83,17 @@ def test_the_curriculum_claim_needs_an_interior_peak_and_a_fall():
         "Early-learning curriculum: λ first rises, then falls"] == "does not hold"
 
 
-def _write_group(path, task, condition, seeds=2, episodes=3):
+def _write_group(path, task, conditions, seeds=2, episodes=3):
+    """A group directory with training rows of ``conditions`` (a name, or a tuple of names trained together)."""
     import json
 
     os.makedirs(path)
     with open(os.path.join(path, "metrics.jsonl"), "w") as f:
-        for s in range(seeds):
-            for e in range(1, episodes + 1):
-                f.write(json.dumps(dict(task=task, condition=condition, seed=s, episode=e, score=1.0, gap=1.5,
-                                        dscale=0.5, **{"lambda": 0.6})) + "\n")
+        for c in (conditions,) if isinstance(conditions, str) else conditions:
+            for s in range(seeds):
+                for e in range(1, episodes + 1):
+                    f.write(json.dumps(dict(task=task, condition=c, seed=s, episode=e, score=1.0, gap=1.5,
+                                            dscale=0.5, **{"lambda": 0.6})) + "\n")
 
 
 def test_per_condition_runs_of_one_task_merge_and_a_repeated_condition_is_refused(tmp_path):
@@ -169,23 +171,18 @@ def _write_eval(group, task, scores, trials=4):
         json.dump(dict(labels=labels, returns=returns, trials=trials, episode_length=10, timing={}), f)
 
 
-def _main_and_ablation(tmp_path, ablation, ablation_scores, main_scores=None):
-    """A Tail3 run of the paper's three conditions (5 models each) and a 1-model ablation run, both evaluated.
+MAIN_SCORES = {  # five models per condition: (nominal, k=3, k=6) each
+    "nominal": [(200, 150, 120), (210, 160, 130), (190, 140, 110), (205, 155, 125), (195, 145, 115)],
+    "full": [(-2, -2, -4), (-1, -3, -5), (-3, -1, -3), (-2, -2, -4), (-2, -2, -4)],
+    "proposal": [(150, 120, 100), (160, 110, 90), (140, 130, 95), (155, 115, 92), (145, 125, 98)]}
+
+
+def _main_and_ablation(tmp_path, ablation, ablation_scores):
+    """A Tail3 run of the paper's three conditions (MAIN_SCORES) and a 1-model ablation run, both evaluated.
     Proposal's robust statistics (the middle three of five): nominal 150 ± 12.4, k=3 120 ± 12.4, k=6 95 ± 7.5."""
-    main_scores = main_scores or {
-        "nominal": [(200, 150, 120), (210, 160, 130), (190, 140, 110), (205, 155, 125), (195, 145, 115)],
-        "full": [(-2, -2, -4), (-1, -3, -5), (-3, -1, -3), (-2, -2, -4), (-2, -2, -4)],
-        "proposal": [(150, 120, 100), (160, 110, 90), (140, 130, 95), (155, 115, 92), (145, 125, 98)]}
     gpu, cpu = tmp_path / "gpu" / "tail3", tmp_path / "cpu" / "tail3"
-    _write_group(str(gpu / "main"), "tail3", "nominal", seeds=5, episodes=10)
-    with open(gpu / "main" / "metrics.jsonl", "a") as f:  # the other two conditions' rows in the same group
-        import json
-        for c in ("full", "proposal"):
-            for s in range(5):
-                for e in range(1, 11):
-                    f.write(json.dumps(dict(task="tail3", condition=c, seed=s, episode=e, score=1.0, gap=1.5,
-                                            dscale=0.5, **{"lambda": 0.95})) + "\n")
-    _write_eval(str(gpu / "main"), "tail3", main_scores)
+    _write_group(str(gpu / "main"), "tail3", tuple(MAIN_SCORES), seeds=5, episodes=10)
+    _write_eval(str(gpu / "main"), "tail3", MAIN_SCORES)
     _write_group(str(cpu / ablation), "tail3", ablation, seeds=1, episodes=10)
     _write_eval(str(cpu / ablation), "tail3", {ablation: ablation_scores})
     return [str(gpu), str(cpu)]
@@ -242,7 +239,7 @@ def test_one_no_mmb_seed_has_no_interval_of_its_own_in_the_k6_comparison(tmp_pat
     # Proposal's k = 6: 95 ± 7.5; one -MMB model at 70 is below it by more than that (with a NaN half-width of its
     # own, the comparison was always False before)
     t3 = rr.load_runs(_main_and_ablation(tmp_path, "no_mmb", [(180, 120, 70)]))["tail3"]
-    for r in t3["rows"]:  # every row of this fake run has λ 0.6 or 0.95; -MMB's λ → 1 is the claim's other half
+    for r in t3["rows"]:  # every row of this fake run has λ 0.6; -MMB's λ → 1 is the claim's other half
         if r["condition"] == "no_mmb":
             r["lambda"] = 0.999
     t3["curves"] = report.curves(t3["rows"])
