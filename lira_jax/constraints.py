@@ -20,7 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from lira_jax.nn import squmoid
+from lira_jax.nn import masked_mean, squmoid
 
 sg = jax.lax.stop_gradient
 
@@ -84,13 +84,6 @@ def light_robust_residual(gap, rho, delta):
     return gap - rho + delta
 
 
-def _masked_mean(x, mask):
-    if mask is None:
-        return jnp.mean(x)
-    mask = mask.astype(x.dtype)
-    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
-
-
 def lambda_loss(lam, residual, mask=None):
     """L^λ = −(1/N) Σ_i λ_i δ_i (Alg. 1, appendix "Auto-tuning of λ"); gradient only into λ.
 
@@ -98,7 +91,7 @@ def lambda_loss(lam, residual, mask=None):
     δ < 0. ``lam`` may be a scalar or per-sample (state-dependent λ(s; ζ)).
     """
     lam = jnp.broadcast_to(lam, residual.shape)
-    return -_masked_mean(lam * sg(residual), mask)
+    return -masked_mean(lam * sg(residual), mask)
 
 
 def in_band(residual, epsilon):
@@ -116,7 +109,7 @@ def slack_loss(gap, rho, delta, lam, epsilon, mask=None):
     inside = in_band(sg(residual), epsilon)
     lam = jnp.broadcast_to(sg(lam), residual.shape)
     per_sample = jnp.where(inside, lam * delta, jnp.abs(residual))
-    return _masked_mean(per_sample, mask)
+    return masked_mean(per_sample, mask)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -140,7 +133,7 @@ def mmb(losses, gamma, mask=None):
     if mask is None:
         mask = jnp.ones(losses.shape, bool)
     mask = mask.astype(bool)
-    mean = _masked_mean(losses, mask)
+    mean = masked_mean(losses, mask)
     lo = jnp.min(jnp.where(mask, losses, jnp.inf))
     hi = jnp.max(jnp.where(mask, losses, -jnp.inf))
     any_valid = jnp.any(mask)

@@ -43,7 +43,7 @@ import optax
 from lira_jax import adversary as adv_lib
 from lira_jax import constraints
 from lira_jax.model import WorldModel, gap_per_dim, log_prob_aware, log_prob_marginal, normalize_state
-from lira_jax.nn import common_mlp
+from lira_jax.nn import common_mlp, masked_mean
 from lira_jax.optim import adaterm
 
 sg = jax.lax.stop_gradient
@@ -308,11 +308,6 @@ class Learner(NamedTuple):
     constraint_terms: Callable  # (params, hyper, batch) -> per-sample gap, Δ, δ, |δ| ≤ ε
 
 
-def _masked_mean(x, mask):
-    m = mask.astype(x.dtype)
-    return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
-
-
 def learner(config: LiRAConfig) -> Learner:
     """Build the learning rule for one structure; vmap ``init``/``train_step`` over agents."""
     if not isinstance(config, LiRAConfig):
@@ -432,7 +427,7 @@ def learner(config: LiRAConfig) -> Learner:
             d_kl, log_q_kl = d_hat, log_q
         log_prior = adv_lib.prior_log_prob(d_kl, hyper.sigma0)
         kl = adv_lib.kl_monte_carlo(log_q_kl, log_prior)
-        kl_mean = _masked_mean(kl, mask)
+        kl_mean = masked_mean(kl, mask)
         if config.adversary_gradient == "hrg":
             loss_phi = hyper.beta * kl_mean
             loss_score = 0.0
@@ -441,10 +436,10 @@ def learner(config: LiRAConfig) -> Learner:
             # the adversary ascends L^{θ,φ} through ℓ^a (weight ∂L^{θ,φ}/∂ℓ^a_i = w_i (1 − λ_i)) and
             # descends the KL term.
             w = sg(constraints.mmb_weights(per_sample, gamma, mask)) * (1.0 - sg(lam_n))
-            adv_signal = w * (sg(l_a) - sg(_masked_mean(l_a, mask)))
+            adv_signal = w * (sg(l_a) - sg(masked_mean(l_a, mask)))
             kl_signal = sg(kl) - sg(kl_mean)
-            m = mask.astype(log_q.dtype)
-            loss_score = -jnp.sum(adv_signal * log_q * m) + hyper.beta * _masked_mean(kl_signal * log_q, mask)
+            adv_term = jnp.where(mask != 0, adv_signal * log_q * mask.astype(log_q.dtype), 0.0)
+            loss_score = -jnp.sum(adv_term) + hyper.beta * masked_mean(kl_signal * log_q, mask)
             loss_phi = 0.0
         loss_adv = hyper.learn_adversary * (loss_phi + loss_score)
 
@@ -458,13 +453,13 @@ def learner(config: LiRAConfig) -> Learner:
         total = mmb.loss + loss_adv + loss_lambda + loss_eta + loss_gamma
         metrics = {
             "loss": total,
-            "l_m": _masked_mean(l_m, mask),
-            "l_a": _masked_mean(l_a, mask),
-            "gap": _masked_mean(gap, mask),
-            "lambda": _masked_mean(lam_n, mask),
+            "l_m": masked_mean(l_m, mask),
+            "l_a": masked_mean(l_a, mask),
+            "gap": masked_mean(gap, mask),
+            "lambda": masked_mean(lam_n, mask),
             "gamma": gamma,
-            "slack": _masked_mean(delta, mask),
-            "residual": _masked_mean(residual, mask),
+            "slack": masked_mean(delta, mask),
+            "residual": masked_mean(residual, mask),
             "kl": kl_mean,
             "mmb_mean": mmb.mean,
             "mmb_mid": mmb.midrange,

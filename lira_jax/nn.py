@@ -18,6 +18,9 @@ Architectures (app:learn):
 - ``common_mlp``: "two fully-connected layers with 100 neurons for each", activation "the combination
   of Squish function and RMSNorm" -> Dense(100) -> RMSNorm -> Squish, twice, then a Dense output.
 - ``small_mlp``: "two fully-connected layers with 32 neurons for each", Squaresign, no normalisation.
+
+``masked_mean`` is the batch average every loss of the learning rule and the q-VAE uses (Alg. 1's
+(1/N) Σ_i over the valid rows of a padded replay batch).
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ __all__ = [
     "MLP",
     "common_mlp",
     "small_mlp",
+    "masked_mean",
 ]
 
 
@@ -163,3 +167,19 @@ def small_mlp(out: int, zero_init_output: bool = False) -> MLP:
     """The paper's "small architecture" (app:learn): 2 x 32, Squaresign (b = 1), no normalisation."""
     return MLP(hidden=(32, 32), out=out, activation="squaresign", norm=False,
                zero_init_output=zero_init_output)
+
+
+def masked_mean(x, mask=None):
+    """Mean of ``x`` over the rows where ``mask`` is non-zero: Σ_i m_i x_i / max(Σ_i m_i, 1).
+
+    ``mask=None`` is the plain mean. Rows with ``m_i = 0`` are selected out with ``jnp.where`` rather
+    than multiplied by 0, so a NaN or inf in an unused row reaches neither the value nor its gradient
+    with respect to ``x`` (0 · NaN would be NaN). An all-zero mask gives 0, not 0/0. This cannot
+    protect gradients *upstream* of ``x``: a row computed from NaN inputs still gives 0 · NaN in the
+    chain rule, which is why the replay buffer pads with zeros, not garbage.
+    """
+    if mask is None:
+        return jnp.mean(x)
+    m = jnp.asarray(mask).astype(x.dtype)
+    weighted = jnp.where(m != 0, x * m, jnp.zeros((), x.dtype))
+    return jnp.sum(weighted) / jnp.maximum(jnp.sum(m), 1.0)

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.stats import norm
 
-from lira_jax.nn import common_mlp, squareplus
+from lira_jax.nn import common_mlp, masked_mean, squareplus
 
 sg = jax.lax.stop_gradient
 
@@ -190,13 +190,6 @@ class QVAE(NamedTuple):
     latent: Callable  # (params, obs) -> stop_gradient(encoder mean): the state for the other modules
 
 
-def _masked_mean(x, mask):
-    if mask is None:
-        return jnp.mean(x)
-    m = mask.astype(x.dtype)
-    return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
-
-
 def make(config: QVAEConfig = QVAEConfig()) -> QVAE:
     """Build the q-VAE of ``config`` (encoder and decoder: the common architecture, app:learn)."""
     if not isinstance(config, QVAEConfig):
@@ -252,7 +245,7 @@ def make(config: QVAEConfig = QVAEConfig()) -> QVAE:
         d_q = tsallis_divergence(mu1, s1, 0.0, 1.0, cfg.q)  # [N]
         per_sample = jnp.mean(q_elbo(rec, log_w, d_q, cfg.q, cfg.bound, cfg.log_w_clip,
                                             cfg.stop_gradient_w), axis=0)  # [N]
-        total = -_masked_mean(per_sample, mask)
+        total = -masked_mean(per_sample, mask)
 
         m = jnp.ones(mu1.shape[0], mu1.dtype) if mask is None else mask.astype(mu1.dtype)
         n = jnp.maximum(jnp.sum(m), 1.0)
@@ -260,15 +253,15 @@ def make(config: QVAEConfig = QVAEConfig()) -> QVAE:
         mu_var = jnp.sum(jnp.square(mu1 - mu_mean) * m[:, None], axis=0) / n
         metrics = {
             "qvae_loss": total,
-            "qvae_rec": _masked_mean(jnp.mean(rec, axis=0), mask),
-            "qvae_dq": _masked_mean(d_q, mask),
-            "qvae_kl": _masked_mean(kl_divergence(mu1, s1), mask),
-            "qvae_log_w": _masked_mean(jnp.mean(log_w, axis=0), mask),
-            "qvae_w": _masked_mean(jnp.mean(jnp.exp(jnp.clip(log_w, -cfg.log_w_clip, cfg.log_w_clip)), 0), mask),
-            "qvae_scale": _masked_mean(jnp.mean(s1, axis=-1), mask),
+            "qvae_rec": masked_mean(jnp.mean(rec, axis=0), mask),
+            "qvae_dq": masked_mean(d_q, mask),
+            "qvae_kl": masked_mean(kl_divergence(mu1, s1), mask),
+            "qvae_log_w": masked_mean(jnp.mean(log_w, axis=0), mask),
+            "qvae_w": masked_mean(jnp.mean(jnp.exp(jnp.clip(log_w, -cfg.log_w_clip, cfg.log_w_clip)), 0), mask),
+            "qvae_scale": masked_mean(jnp.mean(s1, axis=-1), mask),
             # "active units" (Burda et al. 2016): latent dimensions whose mean varies over the batch.
             "qvae_active": jnp.sum((mu_var > 1e-2).astype(mu1.dtype)),
-            "qvae_rmse": jnp.sqrt(_masked_mean(jnp.mean(jnp.square(jnp.mean(loc, 0) - x), axis=-1), mask)),
+            "qvae_rmse": jnp.sqrt(masked_mean(jnp.mean(jnp.square(jnp.mean(loc, 0) - x), axis=-1), mask)),
         }
         return total, metrics
 

@@ -145,3 +145,15 @@ def test_zero_init_output_is_exactly_zero(factory):
     assert np.all(np.asarray(y) == 0.0)
     assert np.abs(np.asarray(g_out)).sum() > 0
     assert np.abs(np.asarray(y_other)).max() > 1e-3
+
+
+def test_masked_mean_ignores_unused_rows():
+    x = jnp.array([1.0, 2.0, 3.0, jnp.nan, jnp.inf, -jnp.inf])
+    mask = jnp.array([1, 1, 1, 0, 0, 0], bool)
+    assert float(nn.masked_mean(x, mask)) == pytest.approx(2.0)
+    assert float(nn.masked_mean(x[:3])) == pytest.approx(2.0)  # mask=None: the plain mean
+    g = jax.grad(lambda v: nn.masked_mean(v, mask))(x)
+    np.testing.assert_allclose(g, [1 / 3, 1 / 3, 1 / 3, 0.0, 0.0, 0.0], rtol=1e-6, atol=0)
+    assert float(nn.masked_mean(x, jnp.zeros(6, bool))) == 0.0  # no valid row: 0, not 0/0
+    w = jnp.array([2.0, 1.0, 1.0, 0.0, 0.0, 0.0])  # float weights: Σ w x / Σ w
+    assert float(nn.masked_mean(x, w)) == pytest.approx((2 + 2 + 3) / 4)
