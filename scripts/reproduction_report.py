@@ -28,6 +28,11 @@ PAPER_LAMBDA = {"tail2": (0.474, 0.279), "tail3": (0.630, 0.282), "tail4": (0.69
 RHO = 1.5
 
 
+def _all_paper_conditions(run):
+    """Whether Table "performance"'s three methods all have test results in this task's run."""
+    return bool(run) and set(PAPER_CONDITIONS) <= set(run["summary"].get("metric_stats", {}))
+
+
 def load_runs(dirs):
     """{task: run} from run directories. Directories of the same task are merged (a group split into
     per-condition runs, e.g. Tail4 Proposal on one machine and Tail4 Nominal on the next: every agent's
@@ -209,8 +214,8 @@ def claims(runs):
         if not r or "metric_stats" not in r["summary"]:
             continue
         ms = r["summary"]["metric_stats"]
-        if "proposal" not in ms:
-            continue
+        if not _all_paper_conditions(r):
+            continue  # a comparison needs all three methods (Proposal alone would "win")
         top = max(ms, key=lambda c: ms[c][0])
         tight = min(ms, key=lambda c: ms[c][1])
         best.append((task, top, tight, {c: ms[c] for c in ms}))
@@ -220,7 +225,7 @@ def claims(runs):
         n_tasks = len(best)
         ok = all(top == "proposal" and tight == "proposal" for _, top, tight, _ in best)
         verdict = ("holds" if ok and n_tasks == 3 else "partly" if any(top == "proposal" for _, top, _, _ in best)
-                   else "does not hold") + ("" if n_tasks == 3 else f" (only {n_tasks} of 3 tasks run)")
+                   else "does not hold") + ("" if n_tasks == 3 else f" (only {n_tasks} of 3 tasks have all three methods)")
         out.append(("Proposal has the best eq:metric on all three tasks, with the smallest spread", ev, verdict,
                     "holds if Proposal has the highest mean and the smallest half-width on every task"))
     # 4. The proposal's gap settles near ρ
@@ -408,8 +413,14 @@ def write(runs, out_path, notes_path):
             cells.append(_fmt(*p))
             r = runs.get(t)
             ms = r["summary"].get("metric_stats", {}).get(c) if r else None
-            cells.append(_fmt(*ms) if ms else ("trained, not yet evaluated" if r else "not run"))
+            trained = bool(r) and any(x["condition"] == c for x in r["rows"])
+            cells.append((_fmt(*ms) + ("" if _all_paper_conditions(r) else " †")) if ms
+                         else "trained, not yet evaluated" if trained else "not run")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    if any(r["summary"].get("metric_stats") and not _all_paper_conditions(r) for r in runs.values()):
+        lines += ["", "† Not all of Nominal, Full and Proposal are evaluated on this task: eq:metric's first "
+                  "term takes its max over the methods evaluated so far, so this number changes when the others "
+                  "are added."]
     lines += ["", "## Table \"balance\" (final λ of Proposal)", "", "| task | paper | ours |", "|---|---|---|"]
     for t in TASKS:
         r = runs.get(t)
@@ -467,7 +478,8 @@ def main():
     ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2",
                                                   "results/paper1_cpu/no_rnf_200/tail3",
                                                   "results/paper1_cpu/no_hrg_200/tail3",
-                                                  "results/paper1_cpu/no_lira_200/tail3"])
+                                                  "results/paper1_cpu/no_lira_200/tail3",
+                                                  "results/tail4_paper/proposal/tail4"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
     ap.add_argument("--notes", default="docs/reproduction_notes.md")
     args = ap.parse_args()

@@ -63,7 +63,24 @@ def test_claims_combine_the_tasks_and_skip_unevaluated_ones_for_the_test_claims(
     assert v["Nominal degrades as the disturbance grows"] == "holds"
     assert v["Proposal's light-robust gap settles near ρ = 1.5"] == "partly"
     assert v["Proposal has the best eq:metric on all three tasks, with the smallest spread"].endswith(
-        "(only 1 of 3 tasks run)")
+        "(only 1 of 3 tasks have all three methods)")
+
+
+def test_a_task_without_all_three_methods_is_no_comparison_and_an_untrained_method_is_not_run(tmp_path):
+    flat, gap = [0.5] * 10, [1.6] * 10
+    full3 = {"nominal": (200, 150, 120), "full": (-2, -2, -4), "proposal": (150, 120, 100)}
+    runs = {"tail2": _run("tail2", flat, gap, full3),
+            "tail4": _run("tail4", flat, gap, {"proposal": (15, 9, 5)})}  # Full trained, not evaluated
+    ev = {name: (evidence, verdict) for name, evidence, verdict, _ in rr.claims(runs)}
+    evidence, verdict = ev["Proposal has the best eq:metric on all three tasks, with the smallest spread"]
+    assert "tail4" not in evidence and verdict.endswith("(only 1 of 3 tasks have all three methods)")
+    table = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read().split("## ")[1]
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in table.splitlines()
+            if line.startswith("| nominal") or line.startswith("| full") or line.startswith("| proposal")}
+    assert rows["nominal"][6].strip(" |") == "not run"  # tail4 ours: never trained
+    assert rows["full"][6].strip(" |") == "trained, not yet evaluated"
+    assert rows["proposal"][6].strip(" |").endswith("†") and "† Not all of Nominal" in table
+    assert "†" not in rows["proposal"][2]  # tail2 has all three
 
 
 @pytest.mark.parametrize("finals, verdict", [((0.45, 0.60, 0.70), "holds"), ((0.45, 0.48, 0.70), "does not hold"),
