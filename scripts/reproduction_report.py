@@ -479,6 +479,7 @@ def main():
                                                   "results/paper1_cpu/no_rnf_200/tail3",
                                                   "results/paper1_cpu/no_hrg_200/tail3",
                                                   "results/paper1_cpu/no_lira_200/tail3",
+                                                  "results/paper1_cpu/no_mmb_200/tail3",
                                                   "results/tail4_paper/proposal/tail4"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
     ap.add_argument("--notes", default="docs/reproduction_notes.md")
