@@ -28,11 +28,6 @@ PAPER_LAMBDA = {"tail2": (0.474, 0.279), "tail3": (0.630, 0.282), "tail4": (0.69
 RHO = 1.5
 
 
-def _all_paper_conditions(run):
-    """Whether Table "performance"'s three methods all have test results in this task's run."""
-    return bool(run) and set(PAPER_CONDITIONS) <= set(run["summary"].get("metric_stats", {}))
-
-
 def load_runs(dirs):
     """{task: run} from run directories. Directories of the same task are merged (a group split into
     per-condition runs, e.g. Tail4 Proposal on one machine and Tail4 Nominal on the next: every agent's
@@ -68,6 +63,11 @@ def load_runs(dirs):
 PAPER_CONDITIONS = ("nominal", "full", "proposal")  # Table "performance"
 ABLATIONS = ("no_lira", "no_rnf", "no_hrg", "no_mmb")  # Fig. "ablation_summary", each against Proposal
 DISTURBANCES = ("nominal", "brownian3", "brownian6")  # the test disturbances, as named in eval.json
+
+
+def _all_paper_conditions(run):
+    """Whether Table "performance"'s three methods all have test results in this task's run."""
+    return bool(run) and set(PAPER_CONDITIONS) <= set(run["summary"].get("metric_stats", {}))
 
 
 def _eval_subset(evals, conditions):
@@ -211,11 +211,9 @@ def claims(runs):
     best = []
     for task in TASKS:
         r = runs.get(task)
-        if not r or "metric_stats" not in r["summary"]:
-            continue
-        ms = r["summary"]["metric_stats"]
         if not _all_paper_conditions(r):
             continue  # a comparison needs all three methods (Proposal alone would "win")
+        ms = r["summary"]["metric_stats"]
         top = max(ms, key=lambda c: ms[c][0])
         tight = min(ms, key=lambda c: ms[c][1])
         best.append((task, top, tight, {c: ms[c] for c in ms}))
@@ -413,9 +411,8 @@ def write(runs, out_path, notes_path):
             cells.append(_fmt(*p))
             r = runs.get(t)
             ms = r["summary"].get("metric_stats", {}).get(c) if r else None
-            trained = bool(r) and any(x["condition"] == c for x in r["rows"])
             cells.append((_fmt(*ms) + ("" if _all_paper_conditions(r) else " †")) if ms
-                         else "trained, not yet evaluated" if trained else "not run")
+                         else "trained, not yet evaluated" if r and c in r["curves"] else "not run")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     if any(r["summary"].get("metric_stats") and not _all_paper_conditions(r) for r in runs.values()):
         lines += ["", "† Not all of Nominal, Full and Proposal are evaluated on this task: eq:metric's first "
