@@ -477,7 +477,8 @@ def main():
                                                   "results/paper1_cpu/no_hrg_200/tail3",
                                                   "results/paper1_cpu/no_lira_200/tail3",
                                                   "results/paper1_cpu/no_mmb_200/tail3",
-                                                  "results/tail4_paper/proposal/tail4"])
+                                                  "results/tail4_paper/proposal/tail4",
+                                                  "results/tail4_paper/nominal_full/tail4"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
     ap.add_argument("--notes", default="docs/reproduction_notes.md")
     args = ap.parse_args()
