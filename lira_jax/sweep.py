@@ -502,6 +502,9 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     deadline = None if time_limit is None else time.perf_counter() + time_limit
     jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
     out = resolved["out"]
+    # refuse before anything is written: a run's sweep.json keeps describing its checkpoints
+    for g in group_setups(resolved):
+        train.check_run_dir(g.dir, g.fingerprint, g.fingerprint_defaults, resume=resume)
     os.makedirs(out, exist_ok=True)
     train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
     device = jax.devices()[0]

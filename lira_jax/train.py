@@ -514,6 +514,34 @@ class TimeLimitReached(Exception):
         self.episode = episode
 
 
+def check_run_dir(run_dir: str, config: dict, config_defaults: Optional[dict] = None,
+                  resume: bool = False) -> Optional[int]:
+    """The checks :func:`run_group` makes before it trains in ``run_dir``, without building anything: the latest
+    checkpoint's episode (``None`` when there is none); :class:`RunExistsError` if there is one and ``resume`` is
+    false, ``ConfigMismatchError`` if it was written by another config. ``lira_jax.sweep.run`` calls it for
+    every group before it writes the run's ``sweep.json``, so a refused invocation leaves that file alone."""
+    from lira_jax.checkpoint import RunCheckpointer
+
+    ckdir = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(ckdir):
+        return None
+    ckpt = RunCheckpointer(ckdir, config, defaults=config_defaults)
+    try:
+        latest = ckpt.latest_episode()
+        if latest is not None:
+            _refuse_without_resume(run_dir, latest, resume)
+            ckpt.check_config(latest)
+    finally:
+        ckpt.close()
+    return latest
+
+
+def _refuse_without_resume(run_dir: str, latest: int, resume: bool) -> None:
+    if not resume:
+        raise RunExistsError(f"{run_dir} already holds a checkpoint (episode {latest}); pass --resume "
+                             "to continue it, or choose another --out directory")
+
+
 def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, run_keys, run_dir: str,
               config: dict, config_defaults: Optional[dict] = None, resume: bool = False,
               progress: bool = True, desc: str = "train",
@@ -540,9 +568,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
     start = 0
     latest = ckpt.latest_episode()
     if latest is not None:
-        if not resume:
-            raise RunExistsError(f"{run_dir} already holds a checkpoint (episode {latest}); pass --resume "
-                                 "to continue it, or choose another --out directory")
+        _refuse_without_resume(run_dir, latest, resume)
         agents, buffers, saved_key, meta = ckpt.restore(latest, state.agents, state.buffers)
         if meta.get("extra", {}).get("eval_only") and latest < cfg.episodes:
             raise EvalOnlyCheckpointError(

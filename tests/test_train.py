@@ -105,10 +105,13 @@ def test_existing_run_needs_resume_and_config_must_match(reference_run):
     from lira_jax.train import RunExistsError
 
     out, _ = reference_run
+    before = open(os.path.join(out, "sweep.json")).read()
     with pytest.raises(RunExistsError, match="--resume"):
         _sweep(out, "--no-eval", "--no-report")
     with pytest.raises(ConfigMismatchError, match="different configuration"):
         _sweep(out, "--resume", "--seed", "7", "--no-eval", "--no-report")
+    # a refused invocation leaves the run's record alone (tools such as scripts/slim_run.py read it)
+    assert open(os.path.join(out, "sweep.json")).read() == before
 
 
 def test_resume_equals_uninterrupted(reference_run, tmp_path):
@@ -520,3 +523,4 @@ def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tm
     with pytest.raises(SystemExit) as e:
         sweep.parse_args(["--replay-unroll", "0"])
     assert e.value.code == 2
+
