@@ -415,7 +415,14 @@ def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: st
         return (params, hyper, planner), a, jnp.zeros(a.shape[:-1] + (env.disturbance_size,))
 
     if collect == "host":
-        step_host = jax.jit(step_fn)
+        # params and hyper as inputs only, as in make_trainer's host driver: a jitted step_fn would write
+        # copies of every parameter leaf at every control step
+        _policy_host = jax.jit(policy)
+
+        def step_host(carry, obs, key, t):
+            params, hyper, planner = carry
+            planner, a = _policy_host(params, hyper, planner, obs, key, t)
+            return (params, hyper, planner), a, jnp.zeros(a.shape[:-1] + (env.disturbance_size,))
 
         def evaluate(params, hyper, disturbances, keys, progress=None):
             a, e = disturbances.shape[:2]
