@@ -524,3 +524,36 @@ def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tm
         sweep.parse_args(["--replay-unroll", "0"])
     assert e.value.code == 2
 
+
+def test_explore_diagnosis_repeats_the_runs_test_and_switches_one_thing_at_a_time(reference_run):
+    """scripts/explore_diagnosis.py: with exploration off and the nominal test noise it replays the run's own test
+    episodes (eval.json's nominal returns); exploration changes the executed actions and the adversary mode
+    applies the adversary's d instead of the test noise."""
+    import importlib.util
+
+    out, _ = reference_run
+    spec = importlib.util.spec_from_file_location("explore_diagnosis",
+                                                  os.path.join(ROOT, "scripts", "explore_diagnosis.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.diagnose(str(out), None, None, trials=2)
+    assert res["episode"] == EPISODES
+    with open(os.path.join(out, "tail3", "main", "eval.json")) as f:
+        ev = json.load(f)
+    rows = {(r["condition"], r["seed"], r["explore"], r["disturbance"]): r for r in res["rows"]}
+    assert len(rows) == len(ev["labels"]) * len(mod.MODES)
+    for i, lab in enumerate(ev["labels"]):
+        test = rows[(lab["condition"], lab["seed"], "off", "nominal")]
+        assert test["returns"] == pytest.approx(ev["returns"]["nominal"][i], rel=1e-4, abs=1e-4)
+        explored = rows[(lab["condition"], lab["seed"], "on", "nominal")]
+        assert explored["mean_scale"] > 0 and explored["returns"] != pytest.approx(test["returns"])
+        adversary = rows[(lab["condition"], lab["seed"], "off", "adversary")]
+        assert adversary["mean_abs_d"] != pytest.approx(test["mean_abs_d"])
+        # the smoke preset's 16-step episodes end within the first 50 steps: "first" explores throughout, with
+        # the same noise as "on"
+        first = rows[(lab["condition"], lab["seed"], "first", "nominal")]
+        assert first["returns"] == pytest.approx(explored["returns"], rel=1e-5, abs=1e-5)
+    with pytest.raises(SystemExit, match="eval_trials"):
+        mod.diagnose(str(out), None, None, trials=3)
+    assert {r["explore"] for r in res["rows"]} == {"off", "on", "first"}
+    assert "explore first 50 steps, nominal" in "\n".join(mod.to_markdown(res))
