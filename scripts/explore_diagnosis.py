@@ -56,18 +56,18 @@ def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, s
         raise SystemExit(f"--task {task}: the run has {tasks}")
     task = task or tasks[0]
     jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
+    s = sweep.settings_of(resolved)
+    if trials > s.eval_trials:
+        raise SystemExit(f"--trials {trials}: allowed: 1 to the run's eval_trials ({s.eval_trials})")
     g = next(sweep.group_setups(resolved, tasks=[task]))
     restored = sweep.restore_group(g, episode)
     if restored is None:
         raise SystemExit(f"{g.dir}: no checkpoint")
     ep, agents, _, _ = restored
     params, hyper = agents.lira.params, agents.lira.hyper
-    s = sweep.settings_of(resolved)
     env, agent, T = g.env, g.agent, steps or s.episode_length
     n_agents, n_modes = len(g.labels), len(MODES)
     e = n_modes * trials
-    if trials > s.eval_trials:
-        raise SystemExit(f"--trials {trials}: allowed: 1 to the run's eval_trials ({s.eval_trials})")
     explore_code = jnp.asarray(np.repeat([EXPLORE_CODES[m[0]] for m in MODES], trials))  # [E]
     adversary = jnp.asarray(np.repeat([m[1] == "adversary" for m in MODES], trials))
     # the sweep's own test episodes (lira_jax.sweep._run_one, evaluate.evaluate_models): its nominal test noise
