@@ -103,6 +103,14 @@ def test_disturbances(key: jax.Array, trials: int, steps: int, dim: int, sigma0:
     return out
 
 
+def test_episode_keys(keys, trials: int, names=TEST_DISTURBANCES) -> dict:
+    """``{name: [A, trials]}``: the keys of every model's test episodes (initial state, planner samples) as
+    :func:`evaluate_models` uses them, ``split(keys[i], len(names) × trials)`` in blocks of ``trials`` in the
+    order of ``names``. ``keys`` [A]: one key per model."""
+    episode = jax.vmap(lambda k: jax.random.split(k, len(names) * trials))(keys)
+    return {n: episode[:, i * trials:(i + 1) * trials] for i, n in enumerate(names)}
+
+
 def evaluate_models(evaluate_fn, params, hyper, disturbances: dict, keys, progress=None) -> dict:
     """Returns ``{name: [A, trials]}`` of episode returns for every model (A agents) and test disturbance.
 
@@ -119,9 +127,9 @@ def evaluate_models(evaluate_fn, params, hyper, disturbances: dict, keys, progre
     batch = np.broadcast_to(seq[None], (a,) + seq.shape)
     if tuple(keys.shape) != (a,):
         raise ValueError(f"evaluate_models: keys of shape {tuple(keys.shape)}, expected one per model ({a},)")
-    episode_keys = jax.vmap(lambda k: jax.random.split(k, seq.shape[0]))(keys)  # [A, names*trials]
-    returns = evaluate_fn(params, hyper, batch, episode_keys, progress)  # [A, names*trials]
     trials = seq.shape[0] // len(names)
+    episode_keys = jnp.concatenate(list(test_episode_keys(keys, trials, names).values()), axis=1)  # [A, names*trials]
+    returns = evaluate_fn(params, hyper, batch, episode_keys, progress)  # [A, names*trials]
     return {n: returns[:, i * trials:(i + 1) * trials] for i, n in enumerate(names)}
 
 

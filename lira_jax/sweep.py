@@ -474,6 +474,18 @@ def group_setups(resolved: dict, tasks=None):
                              eval_keys=eval_keys, fingerprint=fp, fingerprint_defaults=fp_defaults, mesh=mesh)
 
 
+def test_disturbances_of(resolved: dict, dim: int, steps: Optional[int] = None) -> dict:
+    """The run's test disturbances (``evaluate.test_disturbances`` from the run's seed, its eval_trials and, unless
+    ``steps`` is given, its episode length): the same sequences for every model of every group."""
+    import jax
+
+    from lira_jax import evaluate
+
+    s = settings_of(resolved)
+    return evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
+                                      steps or s.episode_length, dim)
+
+
 def restore_group(g: GroupSetup, episode: Optional[int] = None):
     """``(episode, agents, buffers, meta)`` of group ``g``'s checkpoint after ``episode`` (default: the latest),
     restored into the group's own structure (for scripts that reopen a run, e.g. ``scripts/gap_decomposition.py``);
@@ -522,7 +534,6 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
 def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: bool, do_eval: bool,
              deadline, device) -> dict:
     """Train (or resume) one group, then test it; returns its timing."""
-    import jax
     import numpy as np
 
     from lira_jax import evaluate, train
@@ -552,8 +563,7 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
             raise train.TimeLimitReached(s.episodes)
         t1 = time.perf_counter()
         evaluator = train.make_evaluator(g.agent, g.env_eval, s.episode_length, g.eval_collect, mesh=g.mesh)
-        dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
-                                           s.episode_length, g.env.disturbance_size)
+        dists = test_disturbances_of(resolved, g.env.disturbance_size)
         returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
                                            state.agents.lira.hyper, dists, g.eval_keys)
         timing["eval_wall_s"] = time.perf_counter() - t1

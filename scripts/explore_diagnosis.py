@@ -74,12 +74,10 @@ def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, s
     # and, for trial j, the key of its nominal trial j (initial state, planner samples; here also the exploration
     # noise and the adversary's samples), the same in every mode; so with the run's episode length the first
     # column reproduces the run's eval.json
-    names = evaluate.TEST_DISTURBANCES
-    dists = evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials, T, env.disturbance_size)
-    d_test = jnp.tile(dists["nominal"][:trials], (n_modes, 1, 1))  # [E, T, k]
-    first = names.index("nominal") * s.eval_trials
-    episode_keys = jax.vmap(lambda k: jax.random.split(k, len(names) * s.eval_trials))(g.eval_keys)
-    keys = jnp.tile(episode_keys[:, first:first + trials], (1, n_modes))  # [A, E]
+    d_test = jnp.tile(sweep.test_disturbances_of(resolved, env.disturbance_size, T)["nominal"][:trials],
+                      (n_modes, 1, 1))  # [E, T, k]
+    nominal_keys = evaluate.test_episode_keys(g.eval_keys, s.eval_trials)["nominal"]  # [A, eval_trials]
+    keys = jnp.tile(nominal_keys[:, :trials], (1, n_modes))  # [A, E]
 
     def per_agent(p, h, planner, obs, k, explore):
         out = jax.vmap(agent.act, in_axes=(None, None, 0, 0, 0, 0))(p, h, planner, obs, k, explore)
