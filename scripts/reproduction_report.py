@@ -452,13 +452,14 @@ def write(runs, out_path, notes_path):
             total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
         # conditions trained only (their machine was taken back before the evaluation): the wall time from the
         # commands that trained them
+        # commands that trained them, a row per group (groups of different runs may have run on different machines)
         inv = [x for x in r["invocations"] if not x["evaluated"]]
-        if inv:
-            wall = sum(x["wall_s"] for x in inv)
-            devices = ", ".join(sorted({x["device"] for x in inv}))
-            agents = sum({x["group"]: x["agents"] for x in inv}.values())
-            lines.append(f"| {t} | {devices} | {agents} | {eps} | {wall:.0f} | not yet evaluated |")
-            for x in inv:
+        for g in dict.fromkeys(x["group"] for x in inv):
+            mine = [x for x in inv if x["group"] == g]
+            devices = ", ".join(sorted({x["device"] for x in mine}))
+            lines.append(f"| {t} | {devices} | {mine[0]['agents']} | {eps} | {sum(x['wall_s'] for x in mine):.0f} | "
+                         "not yet evaluated |")
+            for x in mine:
                 total[x.get("platform", "gpu")] += x["wall_s"]
     gpu = sum(v for p, v in total.items() if p != "cpu")
     lines += ["", f"Total: {gpu:.0f} s of GPU time" + (f" and {total['cpu']:.0f} s of CPU time" if "cpu" in total
@@ -473,9 +474,8 @@ def write(runs, out_path, notes_path):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2",
-                                                  "results/paper1_cpu/no_rnf_200/tail3",
+                                                  "results/tail3_ablations/no_lira_no_rnf/tail3",
                                                   "results/paper1_cpu/no_hrg_200/tail3",
-                                                  "results/paper1_cpu/no_lira_200/tail3",
                                                   "results/paper1_cpu/no_mmb_200/tail3",
                                                   "results/tail4_paper/proposal/tail4",
                                                   "results/tail4_paper/nominal_full/tail4"])

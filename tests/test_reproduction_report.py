@@ -128,6 +128,13 @@ def test_per_condition_runs_of_one_task_merge_and_a_repeated_condition_is_refuse
         f.write('{"wall_s": 700.0, "device": "NVIDIA H200", "platform": "gpu", "time": "2026-12-20T14:00:00"}\n')
     out = rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))
     assert "| tail4 | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in open(out).read()
+    # a second such group, trained on another machine: a row of its own, not one row summing both
+    with open(tmp_path / "tail4p" / "tail4" / "main" / "invocations.jsonl", "w") as f:
+        f.write('{"wall_s": 5000.0, "device": "cpu", "platform": "cpu", "time": "2026-12-20T15:00:00"}\n')
+    text = open(rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    assert "| tail4 | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in text
+    assert "| tail4 | cpu | 2 | 3 | 5000 | not yet evaluated |" in text
+    assert "700 s of GPU time and 5000 s of CPU time" in text
     with pytest.raises(SystemExit, match=r"\['proposal'\] of task tail4 already come from"):
         rr.load_runs(dirs[:1] + dirs[:1])
 
