@@ -4,11 +4,14 @@
 #   WHEELS=DIR  where the wheels are (default .whl, filled by ../shared/device/fetch_wheels.sh). The sweep does not
 #               need pyopengl (3.1 MB; MuJoCo imports OpenGL only for EGL/OSMesa rendering), so a directory of the
 #               other wheels frees room in the device's 64-MiB carry, e.g. for an evaluation-only copy
-#               (README, "On a GPU machine": the one-command evaluation of a copy).
+#               (README, "On a GPU machine": the one-command evaluation of a copy). Without WHEELS: runs/whl_gpu
+#               where it was carried, else .whl (the tree with all of .whl outgrew the 64-MiB carry on 2026-12-22:
+#               make it with `mkdir -p runs/whl_gpu && ln -f $(ls .whl/*.whl | grep -v pyopengl) runs/whl_gpu/`).
 #   SLIM=FILE   an evaluation-only copy (scripts/slim_run.py --tar, .tgz or .txz): unpacked into $RUN when $RUN has
 #               no sweep.json yet, so the command evaluates and reports a run that an earlier machine trained.
 if [ ! -d /tmp/site/mujoco ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "${WHEELS:-.whl}"/*.whl \
+  W=${WHEELS:-$( [ -d runs/whl_gpu ] && echo runs/whl_gpu || echo .whl )}
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "$W"/*.whl \
     || exit 1
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1

@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# Several paper-preset sweeps at once on one GPU, each its own process and run directory (issue 5's wall time, issue
+# 6's ablations): groups of 12 agents leave the card idle much of the time (the policy step is launch-latency bound
+# and the native physics runs on the host), so two or three processes may overlap where one program cannot.
+#   bash scripts/gpu_concurrent_session.sh NAME='SWEEP ARGS' [NAME='SWEEP ARGS' ...]
+# e.g. bash scripts/gpu_concurrent_session.sh no_hrg='--task tail3 --conditions no_hrg' \
+#        no_mmb='--task tail3 --conditions no_mmb'
+# NAME: letters, digits and '_'. Job NAME runs `scripts/gpu_paper_run.sh SWEEP ARGS` with RUN=$RUNS/NAME (RUNS
+# default /tmp/runs) and its own copy of the GPU-memory share (XLA_PYTHON_CLIENT_MEM_FRACTION = 0.85 / jobs unless
+# set) and physics threads (--threads: 16 CPUs / jobs, at most 4, unless the job's args name it). SLIM_NAME=copy.txz
+# starts job NAME from an evaluation-only copy (scripts/slim_run.py), as SLIM does for gpu_paper_session.sh.
+# Every job stops by CMD_LIMIT (default 560 s) with a checkpoint; chain the same command on the held machine until
+# every job has printed "sweep exit code 0". A job that completes also writes its gap decomposition (when at least 45
+# s are left) and is skipped by later commands. What comes back: $OUT/concurrent.json (per job: exit code, wall
+# time, episodes done; the card) and the jobs' files (results.tgz, gap_decomposition_gpu.*, slim.tgz.part_*) as one
+# tar in 15-MB parts, $OUT/jobs.tar.part_*: `cat jobs.tar.part_* | tar x` gives NAME/<file> per job.
+# Without a GPU (a dry run on the CPU) it runs the same way on the CPU's backend.
+set -u
+T0=$(date +%s)
+[ $# -ge 1 ] || { echo "usage: $0 NAME='SWEEP ARGS' [NAME='SWEEP ARGS' ...]" >&2; exit 2; }
+names=(); declare -A ARGS
+for spec in "$@"; do
+  name=${spec%%=*}
+  if [ "$name" = "$spec" ] || ! [[ "$name" =~ ^[A-Za-z0-9_]+$ ]]; then
+    echo "job '$spec': expected NAME='SWEEP ARGS' with NAME of letters, digits and '_'" >&2; exit 2
+  fi
+  [ -n "${ARGS[$name]+x}" ] && { echo "job $name given twice" >&2; exit 2; }
+  names+=("$name"); ARGS[$name]=${spec#*=}
+done
+N=${#names[@]}
+RUNS=${RUNS:-/tmp/runs}
+. scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once, before the jobs start (they would race)
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+nvidia-smi -L 2>/dev/null || echo "no nvidia-smi: $(python3 -c 'import jax; print(jax.default_backend())' 2>/dev/null)"
+O=/tmp/concurrent_out; rm -rf "$O"; mkdir -p "$O"
+FRAC=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.85 / $N, 3))")}
+THREADS=$(python3 -c "import os; print(max(1, min(4, (os.cpu_count() or 4) // $N)))")
+CMD_LIMIT=${CMD_LIMIT:-560}
+for name in "${names[@]}"; do
+  run="$RUNS/$name"; mkdir -p "$run" "$O/$name"
+  if [ -f "$run/.done" ]; then
+    echo "$name: complete in an earlier command, skipped"; echo skipped > "$O/$name/status"; continue
+  fi
+  extra=""; [[ " ${ARGS[$name]} " == *" --threads "* ]] || extra="--threads $THREADS"
+  slimvar="SLIM_$name"
+  (
+    # gpu_env.sh (sourced by gpu_paper_run.sh) unpacks SLIM into RUN when RUN has no sweep.json yet
+    export RUN="$run" OUT="$O/$name" XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC SLIM="${!slimvar:-}"
+    S=$(date +%s)
+    # shellcheck disable=SC2086  # the job's sweep args are words
+    TIME_LIMIT=$(( CMD_LIMIT - (S - T0) - 25 )) bash scripts/gpu_paper_run.sh ${ARGS[$name]} $extra > "$O/$name/log" 2>&1
+    E=$(date +%s)
+    rc=$(sed -n 's/^sweep exit code \([0-9]*\)$/\1/p' "$O/$name/log" | tail -1)
+    echo "${rc:-none} $S $E" > "$O/$name/status"
+    REM=$(( CMD_LIMIT + 25 - (E - T0) ))
+    if [ "$rc" = 0 ] && [ "$REM" -gt 45 ]; then
+      timeout "$REM" python3 scripts/gap_decomposition.py "$run" --out "$OUT/gap_decomposition_gpu.json" \
+        > "$O/$name/gap.log" 2>&1 && touch "$run/.done"
+    fi
+  ) &
+done
+wait
+python3 - "$O" "$T0" "${names[@]}" <<'PY'
+import json, os, re, subprocess, sys, time
+o, t0, names = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+try:
+    card = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                          text=True).stdout.strip() or "cpu"
+except OSError:
+    card = "cpu"
+jobs = {}
+for n in names:
+    st = open(os.path.join(o, n, "status")).read().split()
+    log = open(os.path.join(o, n, "log")).read() if os.path.exists(os.path.join(o, n, "log")) else ""
+    ep = re.findall(r"time limit reached after episode (\d+)", log)
+    jobs[n] = (dict(status="complete in an earlier command") if st == ["skipped"] else
+               dict(exit_code=None if st[0] == "none" else int(st[0]), start_s=int(st[1]) - t0,
+                    wall_s=int(st[2]) - int(st[1]), stopped_after_episode=int(ep[-1]) if ep else None))
+out = dict(card=card, jobs=jobs, command_wall_s=int(time.time()) - t0, time=time.strftime("%Y-%m-%dT%H:%M:%S"))
+json.dump(out, open(os.path.join(o, "concurrent.json"), "w"), indent=1)
+print(json.dumps(out))
+PY
+for name in "${names[@]}"; do
+  echo "== $name: $(cat "$O/$name/status")"; [ -f "$O/$name/log" ] && grep -v -i warn "$O/$name/log" | tail -4
+  [ -f "$O/$name/gap.log" ] && grep -v -i warn "$O/$name/gap.log" | tail -2
+done
+if [ -n "${OUT:-}" ]; then
+  cp "$O/concurrent.json" "$OUT/"
+  (cd "$O" && tar cf /tmp/concurrent_jobs.tar --exclude=status "${names[@]}") && split -b 15m /tmp/concurrent_jobs.tar "$OUT/jobs.tar.part_"
+  ls -la "$OUT"
+fi
+exit 0
