@@ -249,8 +249,9 @@ def make(config: QVAEConfig = QVAEConfig()) -> QVAE:
 
         m = jnp.ones(mu1.shape[0], mu1.dtype) if mask is None else mask.astype(mu1.dtype)
         n = jnp.maximum(jnp.sum(m), 1.0)
-        mu_mean = jnp.sum(mu1 * m[:, None], axis=0) / n
-        mu_var = jnp.sum(jnp.square(mu1 - mu_mean) * m[:, None], axis=0) / n
+        counted = (m != 0)[:, None]  # selected, not multiplied: 0 · NaN in an uncounted row would be NaN (masked_mean)
+        mu_mean = jnp.sum(jnp.where(counted, mu1 * m[:, None], 0.0), axis=0) / n
+        mu_var = jnp.sum(jnp.where(counted, jnp.square(mu1 - mu_mean) * m[:, None], 0.0), axis=0) / n
         metrics = {
             "qvae_loss": total,
             "qvae_rec": masked_mean(jnp.mean(rec, axis=0), mask),

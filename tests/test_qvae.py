@@ -199,6 +199,13 @@ def test_loss_ignores_masked_rows():
     loss = jax.jit(lambda o: m.loss(m.init(jax.random.key(1)), o, jax.random.key(3), mask)[0])
     l1, l2 = float(loss(obs)), float(loss(obs.at[4:].set(1e3)))
     assert l1 == pytest.approx(l2, rel=1e-6) and math.isfinite(l1)
+    # nor do its metrics, with a NaN in the masked rows (padding never holds one, but a metric must not turn NaN
+    # from a row it does not count)
+    metrics = jax.jit(lambda o: m.loss(m.init(jax.random.key(1)), o, jax.random.key(3), mask)[1])
+    clean, dirty = metrics(obs), metrics(obs.at[4:].set(jnp.nan))
+    for k in clean:
+        assert math.isfinite(float(dirty[k])), k
+        assert float(dirty[k]) == pytest.approx(float(clean[k]), rel=1e-5, abs=1e-7), k
 
 
 def _train(cfg, steps=300, seed=0):
