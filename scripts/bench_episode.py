@@ -24,10 +24,11 @@ from lira_jax.kernels import ROLLOUTS  # noqa: E402
 from lira_jax.sweep import MATMUL_PRECISIONS  # noqa: E402
 
 
-def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None,
+def setup(agents: int, collect: str, steps: int, capacity: int, candidates: int, task: str, threads=None,
           rollout: str = "xla", wait: str = "block"):
+    """``(trainer, state)``: the sweep's trainer for ``agents`` agents of the paper configuration (conditions
+    nominal, full, proposal in turn) with buffers of ``capacity`` rows, initialised."""
     import jax
-    import numpy as np
 
     import envs.worm as worm
     from lira_jax import agent as agent_lib
@@ -38,19 +39,32 @@ def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, tas
     cfgs = [lira.preset(conds[i % 3], env.obs_size, env.action_size, env.disturbance_size) for i in range(agents)]
     # the sweep's planner (unrolled loops); the results/bench_episode_gpu*.md of 2026-12-13/14 used XLA loops
     ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates, unroll=True), rollout=rollout)
-    cap = max(fill, steps) + steps
-    tr = train.make_trainer(ag, env, train.TrainConfig(episodes=1, episode_length=steps, buffer_capacity=cap,
+    tr = train.make_trainer(ag, env, train.TrainConfig(episodes=1, episode_length=steps, buffer_capacity=capacity,
                                                         collect=collect, replay_chunk=64, host_wait=wait))
-    st = tr.init(jax.random.split(jax.random.key(0), agents), lira.stack_hypers([c.hyper() for c in cfgs]))
+    return tr, tr.init(jax.random.split(jax.random.key(0), agents), lira.stack_hypers([c.hyper() for c in cfgs]))
+
+
+def fill_buffers(st, ro, rows: int):
+    """``st`` with its buffers topped up to ``rows`` rows per agent with copies of the collected episode ``ro``
+    (the learning cost depends on the size alone)."""
+    while int(st.buffers.size[0]) < rows:
+        st = st.replace(buffers=_store_again(st.buffers, ro))
+    return st
+
+
+def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None,
+          rollout: str = "xla", wait: str = "block"):
+    import jax
+    import numpy as np
+
+    tr, st = setup(agents, collect, steps, max(fill, steps) + steps, candidates, task, threads, rollout, wait)
     t0 = time.perf_counter()
     st, _ = tr.collect(st, jax.random.split(jax.random.key(1), agents))
     warm_collect = time.perf_counter() - t0
     t0 = time.perf_counter()
     st, ro = tr.collect(st, jax.random.split(jax.random.key(2), agents))
     collect_s = time.perf_counter() - t0
-    # fill the buffers to `fill` rows with copies of the collected episode (learning cost depends on size only)
-    while int(st.buffers.size[0]) < fill:
-        st = st.replace(buffers=_store_again(st.buffers, ro))
+    st = fill_buffers(st, ro, fill)
     t0 = time.perf_counter()
     st, m = tr.learn(st, jax.random.split(jax.random.key(3), agents))
     warm_learn = time.perf_counter() - t0
@@ -125,7 +139,7 @@ def main():
         md.append(f"| {r['collect']} | {r['wait']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
                   f"{r['control_steps_per_s']:.0f} | "
                   f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
-                  (f"{r['speedup_vs_1_agent']:.1f} |" if "speedup_vs_1_agent" in r else "– (no 1-agent row) |"))
+                  + (f"{r['speedup_vs_1_agent']:.1f} |" if "speedup_vs_1_agent" in r else "– (no 1-agent row) |"))
     write_results(out, dict(info=info, rows=rows), md)
 
 

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Run the benchmark scripts of issues 2-5 on the current machine and put their JSON/Markdown in OUTDIR.
 #   bash scripts/run_benchmarks.sh OUTDIR [part]
-#   part: train_step | guard | mpc | env | episode | policy | kernel | all (default); kernel (and the device trace in
-#   policy) only on a GPU
+#   part: train_step | guard | mpc | env | episode | concurrent | policy | kernel | all (default); kernel, concurrent
+#   (programs at once on one card) and the device trace in policy only on a GPU
 # On the GPU machine (see ../shared/device/README.md) run it after installing the carried wheels.
 set -u
 out=${1:?usage: run_benchmarks.sh OUTDIR [part]}
@@ -28,6 +28,9 @@ if [[ $part == all || $part == episode ]]; then
       --fill 50000 --out "$out/bench_episode_$plat.json"
   run $py scripts/bench_episode.py --agents 1 36 --collect jit --steps 200 --fill 10000 \
       --out "$out/bench_episode_jit_$plat.json"
+fi
+if [[ ($part == all || $part == concurrent) && $plat == gpu ]]; then
+  run $py scripts/bench_concurrent.py --procs 1 3 --agents 12 --single 36 --out "$out/bench_concurrent_$plat.json"
 fi
 if [[ $part == all || $part == policy ]]; then
   run $py scripts/bench_policy.py --agents 1 36 --out "$out/bench_policy_$plat.json"
