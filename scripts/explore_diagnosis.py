@@ -104,7 +104,9 @@ def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, s
     wall = time.perf_counter() - t0
     returns = np.asarray(ro.reward).sum(0).reshape(n_agents, n_modes, trials)
     d = np.abs(np.asarray(ro.disturbance)).reshape(T, n_agents, n_modes, trials, -1)
-    act = np.abs(np.asarray(ro.action)).reshape(T, n_agents, n_modes, trials, -1)
+    a_all = np.asarray(ro.action).reshape(T, n_agents, n_modes, trials, -1)
+    act = np.abs(a_all)
+    change = np.abs(np.diff(a_all, axis=0))  # how much the executed action moves from one control step to the next
     scale = np.asarray(jax.device_get(scales)).reshape(T, n_agents, n_modes, trials)
     rows = []
     for i, lab in enumerate(g.labels):
@@ -112,6 +114,8 @@ def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, s
             rows.append({**lab, "explore": ex, "disturbance": dist, "iqm": float(iqm(returns[i, m])),
                          "mean": float(returns[i, m].mean()), "returns": returns[i, m].tolist(),
                          "mean_abs_d": float(d[:, i, m].mean()), "mean_abs_action": float(act[:, i, m].mean()),
+                         "mean_abs_action_change": float(change[:, i, m].mean()),
+                         "at_bound": float((act[:, i, m] >= 0.99).mean()),
                          "mean_scale": float(scale[:, i, m].mean())})
     return {"run": run_dir, "task": task, "episode": ep, "trials": trials, "episode_length": T,
             "kick_steps": kick_steps,
@@ -128,13 +132,16 @@ def to_markdown(res: dict) -> list[str]:
              f"(the same initial states and planner samples in every mode), {res['episode_length']} steps, native "
              f"MuJoCo on {res['device']} ({res['wall_s']:.0f} s). IQM of the returns per model; mean |d| in the "
              "adversary's normalized units; mean |a| of the executed actions (the action box is [-1, 1]) under the nominal "
-             "noise; plan scale: the exploration noise's standard deviation (AccelMPPI's scale of the plan's first "
-             "step, mean over the action and the steps, without exploration). "
+             "noise; mean |Δa|: how far the executed action moves per control step, and the fraction of action "
+             "elements at the box (|a| ≥ 0.99), under the nominal noise; plan scale: the exploration noise's standard "
+             "deviation (AccelMPPI's scale of the plan's first step, mean over the action and the steps, without "
+             "exploration). "
              "`python scripts/explore_diagnosis.py` regenerates it.", "",
              "| condition | seed | " + " | ".join(_mode_name(ex, dist, res["kick_steps"]) for ex, dist in MODES) +
              " | mean abs d "
-             "(nominal / adversary) | mean abs action (explore off / on) | plan scale |",
-             "|---|---|" + "---|" * (len(MODES) + 3)]
+             "(nominal / adversary) | mean abs action (explore off / on) | mean abs Δa per step (off / on) | "
+             "at the box (off / on) | plan scale |",
+             "|---|---|" + "---|" * (len(MODES) + 5)]
     by = {}
     for r in res["rows"]:
         by.setdefault((r["condition"], r["seed"]), {})[(r["explore"], r["disturbance"])] = r
@@ -143,7 +150,10 @@ def to_markdown(res: dict) -> list[str]:
         lines.append(f"| {c} | {sd} | " + " | ".join(cells) +
                      f" | {modes[('off', 'nominal')]['mean_abs_d']:.3f} / {modes[('off', 'adversary')]['mean_abs_d']:.3f}"
                      f" | {modes[('off', 'nominal')]['mean_abs_action']:.3f} / {modes[('on', 'nominal')]['mean_abs_action']:.3f}"
-                     f" | {modes[('off', 'nominal')]['mean_scale']:.3f} |")
+                     + "".join(f" | {modes[('off', 'nominal')].get(k, float('nan')):.{n}f} / "
+                               f"{modes[('on', 'nominal')].get(k, float('nan')):.{n}f}"
+                               for k, n in (("mean_abs_action_change", 3), ("at_bound", 2)))
+                     + f" | {modes[('off', 'nominal')]['mean_scale']:.3f} |")
     return lines
 
 

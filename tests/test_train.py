@@ -553,6 +553,9 @@ def test_explore_diagnosis_repeats_the_runs_test_and_switches_one_thing_at_a_tim
         # the same noise as "on"
         first = rows[(lab["condition"], lab["seed"], "first", "nominal")]
         assert first["returns"] == pytest.approx(explored["returns"], rel=1e-5, abs=1e-5)
+        # the noise moves the executed action between steps: the same plans with it move more than without
+        assert explored["mean_abs_action_change"] > test["mean_abs_action_change"] >= 0.0
+        assert 0.0 <= test["at_bound"] <= 1.0 and 0.0 <= explored["at_bound"] <= 1.0
     with pytest.raises(SystemExit, match="eval_trials"):
         mod.diagnose(str(out), None, None, trials=3)
     assert {r["explore"] for r in res["rows"]} == {"off", "on", "first"}
