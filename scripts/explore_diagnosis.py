@@ -40,7 +40,9 @@ EXPLORE_CODES = {"off": 0, "on": 1, "first": 2}  # "first": during the first kic
 
 
 def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, steps: int | None = None,
-             kick_steps: int = 50):
+             kick_steps: int = 50, planner: dict | None = None):
+    """``planner``: AccelMPPIConfig fields that replace the run's for the replay (an experiment on the trained
+    models, e.g. ``{"warm_start_ratio": 1.0}``; the sweep's test always uses the run's planner)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -66,6 +68,13 @@ def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, s
     ep, agents, _, _ = restored
     params, hyper = agents.lira.params, agents.lira.hyper
     env, agent, T = g.env, g.agent, steps or s.episode_length
+    if planner:
+        import dataclasses
+
+        from lira_jax import agent as agent_lib
+
+        agent = agent_lib.make(agent.learner.config, dataclasses.replace(agent.planner.config, **planner),
+                               rollout=resolved.get("rollout", "xla"))
     n_agents, n_modes = len(g.labels), len(MODES)
     e = n_modes * trials
     explore_code = jnp.asarray(np.repeat([EXPLORE_CODES[m[0]] for m in MODES], trials))  # [E]
@@ -118,7 +127,7 @@ def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, s
                          "at_bound": float((act[:, i, m] >= 0.99).mean()),
                          "mean_scale": float(scale[:, i, m].mean())})
     return {"run": run_dir, "task": task, "episode": ep, "trials": trials, "episode_length": T,
-            "kick_steps": kick_steps,
+            "kick_steps": kick_steps, "planner_overrides": dict(planner or {}),
             "device": jax.devices()[0].device_kind, "wall_s": wall, "rows": rows}
 
 
@@ -130,7 +139,11 @@ def to_markdown(res: dict) -> list[str]:
     lines = [f"# Training vs test episodes: exploration and the adversary switched one at a time ({res['task']})", "",
              f"`{res['run']}`, checkpoint of episode {res['episode']}; {res['trials']} trials per model and mode "
              f"(the same initial states and planner samples in every mode), {res['episode_length']} steps, native "
-             f"MuJoCo on {res['device']} ({res['wall_s']:.0f} s). IQM of the returns per model; mean |d| in the "
+             f"MuJoCo on {res['device']} ({res['wall_s']:.0f} s)"
+             + ("; **planner changed for this replay** (an experiment, not the paper's test): "
+                + ", ".join(f"{k} = {v}" for k, v in res["planner_overrides"].items())
+                if res.get("planner_overrides") else "")
+             + ". IQM of the returns per model; mean |d| in the "
              "adversary's normalized units; mean |a| of the executed actions (the action box is [-1, 1]) under the nominal "
              "noise; mean |Δa|: how far the executed action moves per control step, and the fraction of action "
              "elements at the box (|a| ≥ 0.99), under the nominal noise; plan scale: the exploration noise's standard "
@@ -157,6 +170,33 @@ def to_markdown(res: dict) -> list[str]:
     return lines
 
 
+def _planner_overrides(ap, items):
+    """``{field: value}`` from ``--planner FIELD=VALUE`` items, each value of its field's type, validated by
+    AccelMPPIConfig itself; a bad item ends the program with the allowed fields (exit code 2) before anything runs."""
+    import dataclasses
+
+    from lira_jax import mpc
+
+    fields = {f.name: f for f in dataclasses.fields(mpc.AccelMPPIConfig)}
+    default = mpc.AccelMPPIConfig()
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in fields:
+            ap.error(f"--planner {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+        kind = type(getattr(default, name))
+        try:
+            out[name] = ({"true": True, "false": False}[text.lower()] if kind is bool
+                         else kind(text) if kind in (int, float, str) else float(text))
+        except (KeyError, ValueError):
+            ap.error(f"--planner {item!r}: {name} takes a {kind.__name__}")
+    try:
+        dataclasses.replace(default, **out)
+    except (ValueError, TypeError) as e:
+        ap.error(f"--planner: {e}")
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir")
@@ -166,8 +206,12 @@ def main():
     ap.add_argument("--steps", type=int, default=None, help="episode length (default: the run's)")
     ap.add_argument("--kick-steps", type=int, default=50,
                     help="the fifth mode explores during this many first control steps (default 50)")
+    ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
+                    help="replace an AccelMPPIConfig field for the replay (repeatable), e.g. warm_start_ratio=1.0: "
+                         "an experiment on the trained models, not the paper's test")
     ap.add_argument("--out", default="results/explore_diagnosis.json", help="the JSON (and beside it the .md)")
     args = ap.parse_args()
+    planner = _planner_overrides(ap, args.planner)
     if args.trials < 1:
         ap.error(f"--trials {args.trials}: allowed: an int >= 1")
     if not os.path.isfile(os.path.join(args.run_dir, "sweep.json")):
@@ -176,7 +220,7 @@ def main():
         ap.error(f"--steps {args.steps}: allowed: an int >= 1")
     if args.kick_steps < 1:
         ap.error(f"--kick-steps {args.kick_steps}: allowed: an int >= 1")
-    res = diagnose(args.run_dir, args.task, args.episode, args.trials, args.steps, args.kick_steps)
+    res = diagnose(args.run_dir, args.task, args.episode, args.trials, args.steps, args.kick_steps, planner)
     write_results(args.out, res, to_markdown(res))
 
 

@@ -560,3 +560,22 @@ def test_explore_diagnosis_repeats_the_runs_test_and_switches_one_thing_at_a_tim
         mod.diagnose(str(out), None, None, trials=3)
     assert {r["explore"] for r in res["rows"]} == {"off", "on", "first"}
     assert "explore first 50 steps, nominal" in "\n".join(mod.to_markdown(res))
+    assert res["planner_overrides"] == {} and "planner changed" not in "\n".join(mod.to_markdown(res))
+
+
+def test_explore_diagnosis_planner_overrides_are_typed_and_checked_before_anything_runs():
+    import argparse
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("explore_diagnosis",
+                                                  os.path.join(ROOT, "scripts", "explore_diagnosis.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ap = argparse.ArgumentParser()
+    assert mod._planner_overrides(ap, ["warm_start_ratio=1", "iterations=8", "accelerate=false"]) == {
+        "warm_start_ratio": 1.0, "iterations": 8, "accelerate": False}
+    assert type(mod._planner_overrides(ap, ["warm_start_ratio=1"])["warm_start_ratio"]) is float
+    for bad in ("warm_start_ratio=2", "no_such_field=1", "iterations=x", "warm_start_ratio"):
+        with pytest.raises(SystemExit) as e:
+            mod._planner_overrides(ap, [bad])
+        assert e.value.code == 2
