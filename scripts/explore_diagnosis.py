@@ -2,7 +2,7 @@
 episode and a test episode, switched one at a time on the same trained models.
 
     python scripts/explore_diagnosis.py RUN_DIR [--task tail4] [--episode N] [--trials 8] [--kick-steps 50]
-        [--out results/NAME.json]
+        [--planner FIELD=VALUE ...] [--out results/NAME.json]
 
 A training episode (Alg. 1's collection) adds exploration noise to the planned action (the plan's own scale,
 ``lira_jax.agent``) and applies the adversary's disturbance d ~ q(d | s); a test episode (``lira_jax.evaluate``,
@@ -177,7 +177,7 @@ def _planner_overrides(ap, items):
 
     from lira_jax import mpc
 
-    fields = {f.name: f for f in dataclasses.fields(mpc.AccelMPPIConfig)}
+    fields = {f.name for f in dataclasses.fields(mpc.AccelMPPIConfig)}
     default = mpc.AccelMPPIConfig()
     out = {}
     for item in items:

@@ -451,7 +451,6 @@ def write(runs, out_path, notes_path):
                          f"{tm.get('eval_wall_s', 0):.0f} |")
             total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
         # conditions trained only (their machine was taken back before the evaluation): the wall time from the
-        # commands that trained them
         # commands that trained them, a row per group (groups of different runs may have run on different machines)
         inv = [x for x in r["invocations"] if not x["evaluated"]]
         for g in dict.fromkeys(x["group"] for x in inv):
