@@ -265,9 +265,14 @@ def test_fault_injection_loop_survives_and_counts(loop, tmp_path):
     cfg = F.FaultConfig(seed=5, loss=0.2, delay_spike_prob=0.05, delay_spike_s=(0.05, 0.15), duplicate_prob=0.08,
                         reorder_prob=0.08, reorder_hold_s=0.01, garbage_prob=0.1, wrong_token_prob=0.05,
                         foreign_prob=0.08, max_duration_s=900.0, ensure_each_by=40)
-    link_cfg = dict(cmd_resend_s=0.01, obs_timeout_s=0.5, rehandshake_after_s=0.3, hello_retry_s=0.02,
+    # The reboot comes at the robot's 5th control step (in the first episode, or the second if the first ended
+    # sooner), so that a later episode needs a new session. It came at the 16th before: on CI's loaded machine the
+    # first episode once ended after a few steps on the safe-stop rule (no OBS for obs_timeout_s = 0.5 s while the
+    # other test worker compiled), the reboot then fell into the last episode, nothing needed a new session, and
+    # the robot counted one. obs_timeout_s = 2 s (the delay spikes are 0.15 s at most) makes such stops rare.
+    link_cfg = dict(cmd_resend_s=0.01, obs_timeout_s=2.0, rehandshake_after_s=0.3, hello_retry_s=0.02,
                     reset_retry_s=0.02, handshake_timeout_s=10.0)
-    with Robot(restart_after_steps=16) as robot:
+    with Robot(restart_after_steps=5) as robot:
         proxy = F.FaultProxy(robot.address, cfg).start()
         try:
             summary = loop.run(proxy.address, out, link_config=link_cfg, handle_signals=False,
@@ -280,7 +285,8 @@ def test_fault_injection_loop_survives_and_counts(loop, tmp_path):
     assert len(rows) == EPISODES and summary["episodes"] == EPISODES
     for k in ("dropped", "delayed", "duplicated", "garbage", "wrong_token", "foreign"):
         assert ps[k] > 0, (k, ps)
-    assert rs["restarts"] == 1 and rs["link_counters"]["sessions"] >= 2
+    episodes = [(r["steps"], r["end_reason"]) for r in rows]
+    assert rs["restarts"] == 1 and rs["link_counters"]["sessions"] >= 2, (episodes, rs)
     hc = summary["link_counters"]
     assert hc.get("internal_errors", 0) == 0
     rc = rs["link_counters"]
