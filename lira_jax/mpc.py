@@ -186,6 +186,33 @@ def mppi_config(**overrides) -> AccelMPPIConfig:
     return AccelMPPIConfig(**fields)
 
 
+def parse_overrides(items, base: Optional[AccelMPPIConfig] = None, option: str = "--planner") -> dict:
+    """``["warm_start_ratio=1.0", ...]`` → ``{"warm_start_ratio": 1.0}``: each value converted to its field's type
+    (bool: true/false; int; float; str), then checked by :class:`AccelMPPIConfig` itself as a replacement of the
+    fields of ``base`` (default: the defaults). A bad item raises ``ValueError`` naming ``option``, the item and what
+    is allowed (the command-line tools turn it into exit code 2 before anything compiles)."""
+    base = AccelMPPIConfig() if base is None else base
+    fields = {f.name for f in dataclasses.fields(AccelMPPIConfig)}
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name, text = name.strip(), text.strip()
+        if not sep or name not in fields:
+            raise ValueError(f"{option} {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+        kind = type(getattr(base, name))
+        try:
+            out[name] = ({"true": True, "false": False}[text.lower()] if kind is bool
+                         else kind(text) if kind in (int, float, str) else float(text))
+        except (KeyError, ValueError):
+            raise ValueError(f"{option} {item!r}: {name} takes a {kind.__name__}"
+                             + (" (true or false)" if kind is bool else "")) from None
+    try:
+        dataclasses.replace(base, **out)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{option} {' '.join(items)}: {e}") from None
+    return out
+
+
 # --------------------------------------------------------------------------------------------------
 # State, carry, info
 # --------------------------------------------------------------------------------------------------

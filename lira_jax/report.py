@@ -3,7 +3,8 @@
 RUN_DIR is ``OUT/<task>`` (holding one sub-directory per group with ``metrics.jsonl`` and ``eval.json``).
 Writes ``RUN_DIR/summary.md`` and PNG figures in the style of the paper's learning-curve figures (mean
 and 95 % band over seeds per condition: score, light-robust gap, λ, disturbance scale) and its
-test-performance figure (per-model IQM returns on the three test disturbances).
+test-performance figure (per-model IQM returns on the three test disturbances). Tests with a changed planner
+(``eval_planner-*.json``, ``python -m lira_jax.sweep --eval-planner``) get a table each, after the paper's test.
 """
 from __future__ import annotations
 
@@ -29,13 +30,19 @@ def _read_jsonl(path):
     return read_jsonl(path)
 
 
-def groups(run_dir: str):
-    """Yield ``(group_dir, metrics rows, eval record or None)`` for every group directory below ``run_dir``
-    (searched recursively, in sorted order; checkpoints and tensorboard directories are skipped)."""
+def group_dirs(run_dir: str):
+    """Yield every group directory (one holding ``metrics.jsonl`` or ``metrics.jsonl.gz``) below ``run_dir``,
+    searched recursively in sorted order; checkpoints and tensorboard directories are skipped."""
     for root, dirs, files in sorted(os.walk(run_dir)):
         dirs[:] = sorted(d for d in dirs if d not in ("checkpoints", "tensorboard"))
-        if "metrics.jsonl" not in files and "metrics.jsonl.gz" not in files:
-            continue
+        if "metrics.jsonl" in files or "metrics.jsonl.gz" in files:
+            yield root
+
+
+def groups(run_dir: str):
+    """Yield ``(group_dir, metrics rows, eval record or None)`` for every group directory below ``run_dir``
+    (:func:`group_dirs`)."""
+    for root in group_dirs(run_dir):
         ep = os.path.join(root, "eval.json")
         ev = None
         if os.path.exists(ep):
@@ -53,6 +60,20 @@ def load(run_dir: str):
         if ev is not None:
             evals.append(ev)
     return rows, evals
+
+
+def variant_evals(run_dir: str) -> dict:
+    """``{file name: [eval records]}`` of the tests with a changed planner (``eval_planner-*.json`` in the group
+    directories below ``run_dir``), by file name in sorted order; each record holds its ``planner_overrides``."""
+    from lira_jax.sweep import EVAL_VARIANT_PREFIX
+
+    out = defaultdict(list)
+    for root in group_dirs(run_dir):
+        for name in sorted(os.listdir(root)):
+            if name.startswith(EVAL_VARIANT_PREFIX) and name.endswith(".json"):
+                with open(os.path.join(root, name)) as f:
+                    out[name].append(json.load(f))
+    return dict(sorted(out.items()))
 
 
 def _sorted_conditions(conds):
@@ -203,6 +224,20 @@ def lambda_table(rows, frac: float = 0.1):
     return out
 
 
+def test_table(summ) -> list:
+    """Markdown rows of a test summary (:func:`eval_summary`): per condition the robust statistic of each test
+    disturbance and, where all three were run, eq:metric."""
+    names = list(next(iter(summ["iqm"].values())))
+    head = "| condition | " + " | ".join(names) + (" | eq:metric |" if "metric_stats" in summ else " |")
+    lines = [head, "|" + "---|" * (len(names) + 1 + ("metric_stats" in summ))]
+    for c in _sorted_conditions(summ["iqm"]):
+        cells = [_fmt(*summ["stats"][c][n]) for n in names]
+        if "metric_stats" in summ:
+            cells.append(_fmt(*summ["metric_stats"][c]))
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write_summary(run_dir: str) -> str:
     rows, evals = load(run_dir)
     if not rows:
@@ -231,19 +266,22 @@ def write_summary(run_dir: str) -> str:
                   for c in _sorted_conditions(bad)]
         lines.append("")
     if summ is not None:
-        names = list(next(iter(summ["iqm"].values())))
         lines += ["## Test performance (Table \"performance\")", "",
                   "Per model: IQM of the test returns; per condition: drop best and worst, drop 1.5-IQR "
                   "outliers, mean ± 95 % CI. The metric is eq:metric.", ""]
-        head = "| condition | " + " | ".join(names) + (" | eq:metric |" if "metric_stats" in summ else " |")
-        lines += [head, "|" + "---|" * (len(names) + 1 + ("metric_stats" in summ))]
-        for c in _sorted_conditions(summ["iqm"]):
-            cells = [_fmt(*summ["stats"][c][n]) for n in names]
-            if "metric_stats" in summ:
-                cells.append(_fmt(*summ["metric_stats"][c]))
-            lines.append(f"| {c} | " + " | ".join(cells) + " |")
+        lines += test_table(summ)
         lines.append("")
         lines.append(f"![test performance]({os.path.basename(plot_test(summ, run_dir))})")
+        lines.append("")
+    variants = {}
+    for name, recs in variant_evals(run_dir).items():
+        variants[name] = v = eval_summary(recs)
+        changed = ", ".join(f"{k} = {x}" for k, x in recs[0]["planner_overrides"].items())
+        lines += [f"## Test with the planner changed: {changed}", "",
+                  f"An experiment beside the paper's test, not instead of it: the same models, disturbances, trials "
+                  f"and keys, with the AccelMPPI fields above changed (`{name}`, "
+                  f"{len(recs)} group{'s' if len(recs) > 1 else ''}).", ""]
+        lines += test_table(v)
         lines.append("")
     lam = lambda_table(rows)
     lines += ["## λ (Table \"balance\")", "",
@@ -277,8 +315,9 @@ def write_summary(run_dir: str) -> str:
 
     path = os.path.join(run_dir, "summary.md")
     write_text_atomic(path, "\n".join(lines))
-    if summ is not None:
-        write_json_atomic(os.path.join(run_dir, "summary.json"), {"eval": summ, "lambda": lam})
+    if summ is not None or variants:
+        write_json_atomic(os.path.join(run_dir, "summary.json"),
+                          {"eval": summ, "lambda": lam, **({"eval_variants": variants} if variants else {})})
     return path
 
 

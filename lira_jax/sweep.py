@@ -8,6 +8,9 @@ no_hrg, proposal_state) form groups of their own. Layout of ``--out``::
     OUT/<task>/<group>/metrics.jsonl   one line per agent and episode (written as it goes)
     OUT/<task>/<group>/checkpoints/    orbax checkpoints (resume with --resume)
     OUT/<task>/<group>/eval.json       test returns of every model (3 disturbances x trials)
+    OUT/<task>/<group>/eval_planner-FIELD-VALUE.json
+                                       the same test with planner fields changed (--eval-planner; an
+                                       experiment beside the paper's test, never instead of it)
     OUT/<task>/summary.md, *.png       tables and figures (python -m lira_jax.report OUT/<task>)
 
 Presets: ``smoke`` (seconds; CI), ``quick`` (the default; minutes on a 2-core CPU), ``paper`` (the full
@@ -134,6 +137,12 @@ def parse_args(argv=None):
     p.add_argument("--tensorboard", action="store_true",
                    help="also write TensorBoard scalars to OUT/<task>/<group>/tensorboard (needs tensorboardX: "
                         "pip install 'lira_jax[tensorboard]')")
+    p.add_argument("--eval-planner", action="append", default=[], metavar="FIELD=VALUE",
+                   help="test with an AccelMPPIConfig field changed (repeatable), e.g. warm_start_ratio=1.0: the "
+                        "paper's test protocol (same disturbances, trials, keys) with that planner, written to "
+                        "<group>/eval_planner-FIELD-VALUE.json beside eval.json and reported in its own table of "
+                        "summary.md; the trained models and their checkpoints are unchanged (use with --resume on a "
+                        "trained run, also on an evaluation-only copy)")
     p.add_argument("--no-eval", action="store_true", help="train only")
     p.add_argument("--no-report", action="store_true", help="do not write summary.md / figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -165,6 +174,9 @@ def validate(args) -> None:
     args.overrides = parse_overrides(args.overrides, conds)
     if args.preset not in PRESETS:
         raise UsageError(f"--preset {args.preset!r}: allowed {', '.join(PRESETS)}")
+    args.eval_planner = parse_eval_planner(args.eval_planner, PRESETS[args.preset])
+    if args.eval_planner and args.no_eval:
+        raise UsageError("--eval-planner with --no-eval: --eval-planner changes the test, which --no-eval skips")
     for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads", "replay_unroll"):
         v = getattr(args, name)
         if v is not None and v < 1:
@@ -254,6 +266,42 @@ def parse_overrides(items, conditions) -> dict:
     return out
 
 
+def planner_config(s: Preset, **overrides):
+    """The sweep's AccelMPPIConfig for preset settings ``s`` (``overrides``: fields replaced, e.g. --eval-planner's).
+    Unrolled planner loops: the same plans, ~10 % less time per control step on an H100 (results/bench_policy_gpu.md).
+    """
+    from lira_jax import mpc
+
+    return dataclasses.replace(mpc.AccelMPPIConfig(horizon=s.horizon, num_candidates=s.num_candidates,
+                                                   iterations=s.iterations, unroll=True), **overrides)
+
+
+def parse_eval_planner(items, s: Preset) -> dict:
+    """``--eval-planner`` items → ``{field: value}`` (:func:`lira_jax.mpc.parse_overrides`, checked against the
+    preset's planner); fields given the value they already have are dropped, so the paper's test is never relabelled
+    as a variant (UsageError)."""
+    from lira_jax import mpc
+
+    base = planner_config(s)
+    try:
+        out = mpc.parse_overrides(items, base, option="--eval-planner")
+    except ValueError as e:
+        raise UsageError(str(e))
+    return {k: v for k, v in out.items() if v != getattr(base, k)}
+
+
+#: Prefix of the files of tests with a changed planner (``eval_planner-FIELD-VALUE[--FIELD-VALUE].json``).
+EVAL_VARIANT_PREFIX = "eval_planner-"
+
+
+def eval_file_name(eval_planner: Optional[dict] = None) -> str:
+    """``eval.json`` for the paper's test, ``eval_planner-FIELD-VALUE[--FIELD-VALUE...].json`` (fields sorted) for the
+    test with those planner fields changed."""
+    if not eval_planner:
+        return "eval.json"
+    return EVAL_VARIANT_PREFIX + "--".join(f"{k}-{str(v).lower()}" for k, v in sorted(eval_planner.items())) + ".json"
+
+
 def gap_exclude_indices(task: str, text: str) -> tuple:
     """``--set gap_exclude=PART[,PART...]`` → the indices of y = [s', r] that the light-robust gap leaves out.
 
@@ -301,7 +349,8 @@ def resolve(args) -> dict:
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
             "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
             "threads": args.threads, "host_wait": args.host_wait, "eval_reserve": args.eval_reserve, "rollout": args.rollout,
-            "replay_unroll": args.replay_unroll, "lira_overrides": args.overrides}
+            "replay_unroll": args.replay_unroll, "lira_overrides": args.overrides,
+            "eval_planner": args.eval_planner}
 
 
 def agent_keys(seed: int, labels):
@@ -416,16 +465,13 @@ def group_setups(resolved: dict, tasks=None):
 
     import envs.worm as worm
     from lira_jax import agent as agent_lib
-    from lira_jax import lira, mpc, train
+    from lira_jax import lira, train
     from lira_jax.checkpoint import config_record
 
     s = settings_of(resolved)
     train_b, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
     collect = "host" if train_b == "mujoco" else "jit"
-    # unrolled planner loops: the same plans, ~10 % less time per control step on an H100
-    # (results/bench_policy_gpu.md)
-    mpc_cfg = mpc.AccelMPPIConfig(horizon=s.horizon, num_candidates=s.num_candidates, iterations=s.iterations,
-                                  unroll=True)
+    mpc_cfg = planner_config(s)
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
                              collect=collect, checkpoint_every=s.checkpoint_every,
@@ -518,7 +564,9 @@ def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = Tru
     for g in group_setups(resolved):
         train.check_run_dir(g.dir, g.fingerprint, g.fingerprint_defaults, resume=resume)
     os.makedirs(out, exist_ok=True)
-    train.write_json_atomic(os.path.join(out, "sweep.json"), resolved)
+    # sweep.json describes the run (its models); a changed test planner is recorded in its own eval file
+    train.write_json_atomic(os.path.join(out, "sweep.json"),
+                            {k: v for k, v in resolved.items() if k != "eval_planner"})
     device = jax.devices()[0]
     summary = {}
     for task in resolved["tasks"]:
@@ -556,20 +604,30 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
     timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
               "agents": len(g.labels), "collect": g.trainer.config.collect,
               "devices_used": 1 if g.mesh is None else int(g.mesh.devices.size)}
-    eval_path = os.path.join(gdir, "eval.json")
+    eval_planner = resolved.get("eval_planner") or {}
+    eval_path = os.path.join(gdir, eval_file_name(eval_planner))
     if do_eval and not (resume and os.path.exists(eval_path)):
         if deadline is not None and deadline - time.perf_counter() < resolved.get("eval_reserve", 0.0):
             # training is complete and checkpointed; the evaluation runs on --resume
             raise train.TimeLimitReached(s.episodes)
         t1 = time.perf_counter()
-        evaluator = train.make_evaluator(g.agent, g.env_eval, s.episode_length, g.eval_collect, mesh=g.mesh)
+        agent = g.agent
+        if eval_planner:  # the trained models, tested with another planner (same disturbances, trials and keys)
+            from lira_jax import agent as agent_lib
+
+            agent = agent_lib.make(agent.learner.config, dataclasses.replace(agent.planner.config, **eval_planner),
+                                   rollout=resolved.get("rollout", "xla"))
+        evaluator = train.make_evaluator(agent, g.env_eval, s.episode_length, g.eval_collect, mesh=g.mesh)
         dists = test_disturbances_of(resolved, g.env.disturbance_size)
         returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
                                            state.agents.lira.hyper, dists, g.eval_keys)
         timing["eval_wall_s"] = time.perf_counter() - t1
-        train.write_json_atomic(eval_path, {
-            "labels": g.labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},
-            "trials": s.eval_trials, "episode_length": s.episode_length, "timing": timing})
+        record = {"labels": g.labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},
+                  "trials": s.eval_trials, "episode_length": s.episode_length, "timing": timing}
+        if eval_planner:
+            record["planner_overrides"] = dict(eval_planner)
+            record["planner"] = dataclasses.asdict(agent.planner.config)
+        train.write_json_atomic(eval_path, record)
     return timing
 
 

@@ -171,30 +171,14 @@ def to_markdown(res: dict) -> list[str]:
 
 
 def _planner_overrides(ap, items):
-    """``{field: value}`` from ``--planner FIELD=VALUE`` items, each value of its field's type, validated by
-    AccelMPPIConfig itself; a bad item ends the program with the allowed fields (exit code 2) before anything runs."""
-    import dataclasses
-
+    """``{field: value}`` from ``--planner FIELD=VALUE`` items (:func:`lira_jax.mpc.parse_overrides`: typed, validated
+    by AccelMPPIConfig); a bad item ends the program with the allowed fields (exit code 2) before anything runs."""
     from lira_jax import mpc
 
-    fields = {f.name for f in dataclasses.fields(mpc.AccelMPPIConfig)}
-    default = mpc.AccelMPPIConfig()
-    out = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep or name not in fields:
-            ap.error(f"--planner {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
-        kind = type(getattr(default, name))
-        try:
-            out[name] = ({"true": True, "false": False}[text.lower()] if kind is bool
-                         else kind(text) if kind in (int, float, str) else float(text))
-        except (KeyError, ValueError):
-            ap.error(f"--planner {item!r}: {name} takes a {kind.__name__}")
     try:
-        dataclasses.replace(default, **out)
-    except (ValueError, TypeError) as e:
-        ap.error(f"--planner: {e}")
-    return out
+        return mpc.parse_overrides(items)
+    except ValueError as e:
+        ap.error(str(e))
 
 
 def main():

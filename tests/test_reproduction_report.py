@@ -271,3 +271,38 @@ def test_one_no_mmb_seed_has_no_interval_of_its_own_in_the_k6_comparison(tmp_pat
         t3, lambda task, c, d: tuple(t3["summary"]["stats"][c][d]))}
     evidence, v = out["-MMB drifts to λ → 1 and is less robust at the strongest disturbance"]
     assert v == "holds", evidence
+
+
+def test_a_test_with_a_changed_planner_is_reported_beside_the_papers_and_moves_no_claim(tmp_path):
+    """eval_planner-*.json (python -m lira_jax.sweep --eval-planner): a table of its own, paper's test → this test
+    per condition, its evaluation time in the compute total; the claims are those of the paper's test alone."""
+    import json
+
+    dirs = _main_and_ablation(tmp_path, "no_lira", [(-10, -12, -15)])
+    before = rr.claims(rr.load_runs(dirs))
+    main = tmp_path / "gpu" / "tail3" / "main"
+    better = {c: [tuple(v + 100 for v in m) for m in models] for c, models in MAIN_SCORES.items()}
+    _write_eval(str(main), "tail3", better)
+    os.replace(main / "eval.json", main / "eval_planner-warm_start_ratio-1.0.json")
+    _write_eval(str(main), "tail3", MAIN_SCORES)  # the paper's test again
+    with open(main / "eval_planner-warm_start_ratio-1.0.json") as f:
+        ev = json.load(f)
+    ev.update(planner_overrides={"warm_start_ratio": 1.0},
+              timing=dict(device="NVIDIA H100 80GB HBM3", platform="gpu", agents=15, eval_wall_s=70.0))
+    with open(main / "eval_planner-warm_start_ratio-1.0.json", "w") as f:
+        json.dump(ev, f)
+    runs = rr.load_runs(dirs)
+    assert rr.claims(runs) == before
+    v = runs["tail3"]["variants"]["eval_planner-warm_start_ratio-1.0.json"]
+    assert v["summary"]["stats"]["proposal"]["nominal"][0] == pytest.approx(
+        runs["tail3"]["summary"]["stats"]["proposal"]["nominal"][0] + 100)
+    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    assert "## Tests with a changed planner" in text and "**tail3**, test with warm_start_ratio = 1.0" in text
+    assert text.index("## Tests with a changed planner") < text.index("## Claims")
+    assert "| proposal | 150 ± 12 → 250 ± 12 |" in text
+    assert "| tail3 | NVIDIA H100 80GB HBM3 | 15 | test with warm_start_ratio = 1.0 | — | 70 |" in text
+    assert "Total: 70 s of GPU time" in text
+    # without such a file there is no such section
+    os.remove(main / "eval_planner-warm_start_ratio-1.0.json")
+    text = open(rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    assert "changed planner" not in text

@@ -226,11 +226,69 @@ def test_cli_rejects_bad_arguments_before_compiling(capsys):
                         (["--set", "obs_dim=3"], "not a settable"),
                         (["--set", "gap_exclude=prev_torque"], "gap_exclude"),
                         (["--matmul-precision", "TF32_TF32_F32_X3"], "needs a GPU"),
-                        (["--matmul-precision", "F16"], "--matmul-precision")):
+                        (["--matmul-precision", "F16"], "--matmul-precision"),
+                        (["--eval-planner", "warm_start=1"], "FIELD one of"),
+                        (["--eval-planner", "warm_start_ratio=1.5"], "0 <= warm_start_ratio <= 1"),
+                        (["--eval-planner", "iterations=two"], "iterations takes a int"),
+                        (["--eval-planner", "warm_start_ratio=1", "--no-eval"], "--no-eval"),
+                        (["--preset", "paper", "--eval-planner", "num_candidates=10"], "must be a positive integer")):
         with pytest.raises(SystemExit) as e:
             sweep.parse_args(bad)
         assert e.value.code == 2
         assert needle in capsys.readouterr().err
+
+
+def test_eval_planner_tests_the_trained_models_with_another_planner_beside_the_papers_test(reference_run, tmp_path):
+    """--eval-planner on a trained run: the paper's protocol (disturbances, trials, keys) with planner fields changed,
+    in its own file and summary table; the models, eval.json and sweep.json stay as they were. Through the same code
+    path with the run's own planner value the returns are eval.json's, bitwise."""
+    from lira_jax import sweep
+
+    ref_out, _ = reference_run
+    out = tmp_path / "variant"
+    shutil.copytree(ref_out, out)
+    main = os.path.join(out, "tail3", "main")
+    with open(os.path.join(main, "eval.json")) as f:
+        paper = json.load(f)
+    with open(os.path.join(out, "sweep.json")) as f:
+        sweep_json = {k: v for k, v in json.load(f).items() if k != "out"}  # the copy's "out" is its own
+    # a field given the value it already has is not a variant: the paper's test, already done, is skipped
+    args = sweep.parse_args(SMOKE_ARGS + ["--out", str(out), "--episodes", str(EPISODES), "--resume",
+                                          "--eval-planner", "warm_start_ratio=0.25"])
+    assert args.eval_planner == {}
+    # the variant code path with the run's own value (set past the CLI, which drops it): eval.json's returns
+    resolved = sweep.resolve(args)
+    resolved["eval_planner"] = {"warm_start_ratio": 0.25}
+    sweep.run(resolved, resume=True, progress=False, do_report=False)
+    with open(os.path.join(main, "eval_planner-warm_start_ratio-0.25.json")) as f:
+        same = json.load(f)
+    assert same["returns"] == paper["returns"] and same["labels"] == paper["labels"]
+    os.remove(os.path.join(main, "eval_planner-warm_start_ratio-0.25.json"))
+    _sweep(out, "--resume", "--eval-planner", "warm_start_ratio=1.0")
+    path = os.path.join(main, "eval_planner-warm_start_ratio-1.0.json")
+    with open(path) as f:
+        ws1 = json.load(f)
+    assert ws1["planner_overrides"] == {"warm_start_ratio": 1.0} and ws1["planner"]["warm_start_ratio"] == 1.0
+    assert ws1["planner"]["num_candidates"] == sweep.PRESETS["smoke"].num_candidates  # the run's other fields
+    assert ws1["labels"] == paper["labels"] and set(ws1["returns"]) == set(paper["returns"])
+    assert np.asarray(ws1["returns"]["nominal"]).shape == np.asarray(paper["returns"]["nominal"]).shape
+    assert ws1["returns"] != paper["returns"]  # another planner, other actions
+    with open(os.path.join(main, "eval.json")) as f:
+        assert json.load(f) == paper
+    with open(os.path.join(out, "sweep.json")) as f:
+        assert {k: v for k, v in json.load(f).items() if k != "out"} == sweep_json  # no eval_planner: the run's
+    assert _rows(out) == _rows(ref_out)  # nothing trained
+    md = open(os.path.join(out, "tail3", "summary.md")).read()
+    paper_at, variant_at = md.index("## Test performance"), md.index("## Test with the planner changed: "
+                                                                       "warm_start_ratio = 1.0")
+    assert paper_at < variant_at and "eval_planner-warm_start_ratio-1.0.json" in md
+    with open(os.path.join(out, "tail3", "summary.json")) as f:
+        s = json.load(f)
+    v = s["eval_variants"]["eval_planner-warm_start_ratio-1.0.json"]
+    assert set(v["metric"]) == {"nominal", "proposal"} and s["eval"]["iqm"] != v["iqm"]
+    mtime = os.path.getmtime(path)
+    _sweep(out, "--resume", "--eval-planner", "warm_start_ratio=1.0")  # done: not run again
+    assert os.path.getmtime(path) == mtime
 
 
 def test_gap_exclude_part_names_become_each_tasks_indices():
