@@ -11,7 +11,7 @@
 # starts job NAME from an evaluation-only copy (scripts/slim_run.py), as SLIM does for gpu_paper_session.sh.
 # Every job stops by CMD_LIMIT (default 560 s) with a checkpoint; chain the same command on the held machine until
 # every job has printed "sweep exit code 0". A job that completes also writes its gap decomposition (when at least 45
-# s are left) and is skipped by later commands. What comes back: $OUT/concurrent.json (per job: exit code, wall
+# s are left; an evaluation-only copy has none) and is skipped by later commands. What comes back: $OUT/concurrent.json (per job: exit code, wall
 # time, episodes done; the card) and the jobs' files (results.tgz, gap_decomposition_gpu.*, slim.tgz.part_*) as one
 # tar in 15-MB parts, $OUT/jobs.tar.part_*: `cat jobs.tar.part_* | tar x` gives NAME/<file> per job.
 # Without a GPU (a dry run on the CPU) it runs the same way on the CPU's backend.
@@ -55,7 +55,12 @@ for name in "${names[@]}"; do
     REM=$(( CMD_LIMIT + 25 - (E - T0) ))
     if [ "$rc" = 0 ] && [ "$REM" -gt 45 ]; then
       timeout "$REM" python3 scripts/gap_decomposition.py "$run" --out "$OUT/gap_decomposition_gpu.json" \
-        > "$O/$name/gap.log" 2>&1 && touch "$run/.done"
+        > "$O/$name/gap.log" 2>&1
+      grc=$?
+      echo "gap_decomposition exit code $grc" >> "$O/$name/gap.log"
+      # done unless the decomposition ran out of time (an evaluation-only copy has no buffers to decompose: exit 2,
+      # and nothing to do in a later command either)
+      [ "$grc" != 124 ] && touch "$run/.done"
     fi
   ) &
 done
