@@ -201,8 +201,7 @@ def parse_overrides(items, base: Optional[AccelMPPIConfig] = None, option: str =
             raise ValueError(f"{option} {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
         kind = type(getattr(base, name))
         try:
-            out[name] = ({"true": True, "false": False}[text.lower()] if kind is bool
-                         else kind(text) if kind in (int, float, str) else float(text))
+            out[name] = {"true": True, "false": False}[text.lower()] if kind is bool else kind(text)
         except (KeyError, ValueError):
             raise ValueError(f"{option} {item!r}: {name} takes a {kind.__name__}"
                              + (" (true or false)" if kind is bool else "")) from None

@@ -76,6 +76,11 @@ def variant_evals(run_dir: str) -> dict:
     return dict(sorted(out.items()))
 
 
+def planner_changes(overrides: dict) -> str:
+    """``field = value, ...`` of planner fields changed for a test (an eval record's ``planner_overrides``)."""
+    return ", ".join(f"{k} = {v}" for k, v in overrides.items())
+
+
 def _sorted_conditions(conds):
     return sorted(set(conds), key=lambda c: (ORDER.index(c) if c in ORDER else len(ORDER), c))
 
@@ -276,7 +281,7 @@ def write_summary(run_dir: str) -> str:
     variants = {}
     for name, recs in variant_evals(run_dir).items():
         variants[name] = v = eval_summary(recs)
-        changed = ", ".join(f"{k} = {x}" for k, x in recs[0]["planner_overrides"].items())
+        changed = planner_changes(recs[0]["planner_overrides"])
         lines += [f"## Test with the planner changed: {changed}", "",
                   f"An experiment beside the paper's test, not instead of it: the same models, disturbances, trials "
                   f"and keys, with the AccelMPPI fields above changed (`{name}`, "

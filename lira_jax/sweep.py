@@ -290,6 +290,18 @@ def parse_eval_planner(items, s: Preset) -> dict:
     return {k: v for k, v in out.items() if v != getattr(base, k)}
 
 
+def with_planner(agent, resolved: dict, overrides: Optional[dict] = None):
+    """``agent`` with its AccelMPPI fields ``overrides`` replaced (the same learner, the run's rollout); ``agent``
+    itself when there are none. For tests of trained models with another planner (--eval-planner,
+    scripts/explore_diagnosis.py --planner)."""
+    if not overrides:
+        return agent
+    from lira_jax import agent as agent_lib
+
+    return agent_lib.make(agent.learner.config, dataclasses.replace(agent.planner.config, **overrides),
+                          rollout=resolved.get("rollout", "xla"))
+
+
 #: Prefix of the files of tests with a changed planner (``eval_planner-FIELD-VALUE[--FIELD-VALUE].json``).
 EVAL_VARIANT_PREFIX = "eval_planner-"
 
@@ -611,12 +623,8 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
             # training is complete and checkpointed; the evaluation runs on --resume
             raise train.TimeLimitReached(s.episodes)
         t1 = time.perf_counter()
-        agent = g.agent
-        if eval_planner:  # the trained models, tested with another planner (same disturbances, trials and keys)
-            from lira_jax import agent as agent_lib
-
-            agent = agent_lib.make(agent.learner.config, dataclasses.replace(agent.planner.config, **eval_planner),
-                                   rollout=resolved.get("rollout", "xla"))
+        # the trained models, tested with another planner where asked (same disturbances, trials and keys)
+        agent = with_planner(g.agent, resolved, eval_planner)
         evaluator = train.make_evaluator(agent, g.env_eval, s.episode_length, g.eval_collect, mesh=g.mesh)
         dists = test_disturbances_of(resolved, g.env.disturbance_size)
         returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,

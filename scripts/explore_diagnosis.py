@@ -67,14 +67,7 @@ def diagnose(run_dir: str, task: str | None, episode: int | None, trials: int, s
         raise SystemExit(f"{g.dir}: no checkpoint")
     ep, agents, _, _ = restored
     params, hyper = agents.lira.params, agents.lira.hyper
-    env, agent, T = g.env, g.agent, steps or s.episode_length
-    if planner:
-        import dataclasses
-
-        from lira_jax import agent as agent_lib
-
-        agent = agent_lib.make(agent.learner.config, dataclasses.replace(agent.planner.config, **planner),
-                               rollout=resolved.get("rollout", "xla"))
+    env, agent, T = g.env, sweep.with_planner(g.agent, resolved, planner), steps or s.episode_length
     n_agents, n_modes = len(g.labels), len(MODES)
     e = n_modes * trials
     explore_code = jnp.asarray(np.repeat([EXPLORE_CODES[m[0]] for m in MODES], trials))  # [E]
@@ -136,12 +129,14 @@ def _mode_name(explore: str, dist: str, kick_steps: int) -> str:
 
 
 def to_markdown(res: dict) -> list[str]:
+    from lira_jax import report
+
     lines = [f"# Training vs test episodes: exploration and the adversary switched one at a time ({res['task']})", "",
              f"`{res['run']}`, checkpoint of episode {res['episode']}; {res['trials']} trials per model and mode "
              f"(the same initial states and planner samples in every mode), {res['episode_length']} steps, native "
              f"MuJoCo on {res['device']} ({res['wall_s']:.0f} s)"
              + ("; **planner changed for this replay** (an experiment, not the paper's test): "
-                + ", ".join(f"{k} = {v}" for k, v in res["planner_overrides"].items())
+                + report.planner_changes(res["planner_overrides"])
                 if res.get("planner_overrides") else "")
              + ". IQM of the returns per model; mean |d| in the "
              "adversary's normalized units; mean |a| of the executed actions (the action box is [-1, 1]) under the nominal "

@@ -399,7 +399,9 @@ def ablation_claims(t3, stats):
 
 def _changed(ev) -> str:
     """The planner fields an eval record of ``--eval-planner`` changed, as ``field = value, ...``."""
-    return ", ".join(f"{k} = {v}" for k, v in ev["planner_overrides"].items())
+    from lira_jax import report
+
+    return report.planner_changes(ev["planner_overrides"])
 
 
 def _variant_tables(runs) -> list:
