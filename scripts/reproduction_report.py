@@ -65,6 +65,7 @@ def load_runs(dirs):
 
 PAPER_CONDITIONS = ("nominal", "full", "proposal")  # Table "performance"
 ABLATIONS = ("no_lira", "no_rnf", "no_hrg", "no_mmb")  # Fig. "ablation_summary", each against Proposal
+TRAIN_ONLY = {"no_hrg"}  # conditions whose claim needs no test (the compute table says so of their untested groups)
 DISTURBANCES = ("nominal", "brownian3", "brownian6")  # the test disturbances, as named in eval.json
 
 
@@ -478,15 +479,16 @@ def write(runs, out_path, notes_path):
     lines += ["## Claims", "", "| claim | our evidence | verdict | rule |", "|---|---|---|---|"]
     for claim, ev, verdict, rule in claims(runs):
         lines.append(f"| {claim} | {ev} | **{verdict}** | {rule} |")
-    lines += ["", "## Compute", "", "| task | device | agents | episodes | train wall (s) | eval wall (s) |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "## Compute", "", "| task | conditions | device | agents | episodes | train wall (s) | eval wall (s) |",
+              "|---|---|---|---|---|---|---|"]
     total = defaultdict(float)  # platform -> seconds
     for t, r in runs.items():
         eps = max(x["episode"] for x in r["rows"])
         for ev in r["evals"]:
             tm = ev.get("timing", {})
-            lines.append(f"| {t} | {tm.get('device')} | {tm.get('agents')} | {eps} | {tm.get('train_wall_s', 0):.0f} | "
-                         f"{tm.get('eval_wall_s', 0):.0f} |")
+            conds = ", ".join(dict.fromkeys(lab["condition"] for lab in ev.get("labels", ())))
+            lines.append(f"| {t} | {conds} | {tm.get('device')} | {tm.get('agents')} | {eps} | "
+                         f"{tm.get('train_wall_s', 0):.0f} | {tm.get('eval_wall_s', 0):.0f} |")
             total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
         # conditions trained only (their machine was taken back before the evaluation): the wall time from the
         # commands that trained them, a row per group (groups of different runs may have run on different machines)
@@ -494,15 +496,19 @@ def write(runs, out_path, notes_path):
         for g in dict.fromkeys(x["group"] for x in inv):
             mine = [x for x in inv if x["group"] == g]
             devices = ", ".join(sorted({x["device"] for x in mine}))
-            lines.append(f"| {t} | {devices} | {mine[0]['agents']} | {eps} | {sum(x['wall_s'] for x in mine):.0f} | "
-                         "not yet evaluated |")
+            conds = mine[0]["conditions"]
+            # -HRG's claim reads training only, so its groups may be trained with --no-eval (the CPU seeds were)
+            todo = "not run (its claim reads training only)" if set(conds) <= TRAIN_ONLY else "not yet evaluated"
+            lines.append(f"| {t} | {', '.join(conds)} | {devices} | {mine[0]['agents']} | {eps} | "
+                         f"{sum(x['wall_s'] for x in mine):.0f} | {todo} |")
             for x in mine:
                 total[x.get("platform", "gpu")] += x["wall_s"]
         for name, v in r.get("variants", {}).items():  # tests with a changed planner: evaluation time only
             for ev in v["records"]:
                 tm = ev.get("timing", {})
-                lines.append(f"| {t} | {tm.get('device')} | {tm.get('agents')} | test with {_changed(ev)} | — | "
-                             f"{tm.get('eval_wall_s', 0):.0f} |")
+                conds = ", ".join(dict.fromkeys(lab["condition"] for lab in ev.get("labels", ())))
+                lines.append(f"| {t} | {conds} | {tm.get('device')} | {tm.get('agents')} | test with {_changed(ev)} | "
+                             f"— | {tm.get('eval_wall_s', 0):.0f} |")
                 total[tm.get("platform", "gpu")] += tm.get("eval_wall_s", 0)
     gpu = sum(v for p, v in total.items() if p != "cpu")
     lines += ["", f"Total: {gpu:.0f} s of GPU time" + (f" and {total['cpu']:.0f} s of CPU time" if "cpu" in total

@@ -127,13 +127,13 @@ def test_per_condition_runs_of_one_task_merge_and_a_repeated_condition_is_refuse
     with open(tmp_path / "tail4n" / "tail4" / "main" / "invocations.jsonl", "w") as f:
         f.write('{"wall_s": 700.0, "device": "NVIDIA H200", "platform": "gpu", "time": "2026-12-20T14:00:00"}\n')
     out = rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))
-    assert "| tail4 | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in open(out).read()
+    assert "| tail4 | nominal | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in open(out).read()
     # a second such group, trained on another machine: a row of its own, not one row summing both
     with open(tmp_path / "tail4p" / "tail4" / "main" / "invocations.jsonl", "w") as f:
         f.write('{"wall_s": 5000.0, "device": "cpu", "platform": "cpu", "time": "2026-12-20T15:00:00"}\n')
     text = open(rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
-    assert "| tail4 | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in text
-    assert "| tail4 | cpu | 2 | 3 | 5000 | not yet evaluated |" in text
+    assert "| tail4 | nominal | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in text
+    assert "| tail4 | proposal | cpu | 2 | 3 | 5000 | not yet evaluated |" in text
     assert "700 s of GPU time and 5000 s of CPU time" in text
     with pytest.raises(SystemExit, match=r"\['proposal'\] of task tail4 already come from"):
         rr.load_runs(dirs[:1] + dirs[:1])
@@ -210,6 +210,20 @@ def _main_and_ablation(tmp_path, ablation, ablation_scores):
     _write_group(str(cpu / ablation), "tail3", ablation, seeds=1, episodes=10)
     _write_eval(str(cpu / ablation), "tail3", {ablation: ablation_scores})
     return [str(gpu), str(cpu)]
+
+
+def test_compute_table_names_each_rows_conditions_and_a_training_only_no_hrg_group(tmp_path):
+    dirs = _main_and_ablation(tmp_path, "no_lira", [(-10, -12, -15)])
+    hrg = tmp_path / "cpu2" / "tail3" / "no_hrg"
+    _write_group(str(hrg), "tail3", "no_hrg", seeds=1, episodes=10)  # trained with --no-eval: no eval.json
+    with open(hrg / "invocations.jsonl", "w") as f:
+        f.write('{"wall_s": 900.0, "device": "cpu", "platform": "cpu", "time": "2026-12-22T04:00:00"}\n')
+    text = open(rr.write(rr.load_runs(dirs + [str(tmp_path / "cpu2" / "tail3")]), str(tmp_path / "R.md"),
+                         str(tmp_path / "no_notes.md"))).read()
+    compute = text[text.index("## Compute"):]
+    assert "| task | conditions | device |" in compute
+    assert "| tail3 | nominal, full, proposal |" in compute and "| tail3 | no_lira |" in compute
+    assert "| tail3 | no_hrg | cpu | 1 | 10 | 900 | not run (its claim reads training only) |" in compute
 
 
 def test_an_ablation_beside_the_main_run_does_not_move_table_performance(tmp_path):
@@ -300,7 +314,8 @@ def test_a_test_with_a_changed_planner_is_reported_beside_the_papers_and_moves_n
     assert "## Tests with a changed planner" in text and "**tail3**, test with warm_start_ratio = 1.0" in text
     assert text.index("## Tests with a changed planner") < text.index("## Claims")
     assert "| proposal | 150 ± 12 → 250 ± 12 |" in text
-    assert "| tail3 | NVIDIA H100 80GB HBM3 | 15 | test with warm_start_ratio = 1.0 | — | 70 |" in text
+    assert ("| tail3 | nominal, full, proposal | NVIDIA H100 80GB HBM3 | 15 | test with warm_start_ratio = 1.0 | — "
+            "| 70 |") in text
     assert "Total: 70 s of GPU time" in text
     # without such a file there is no such section
     os.remove(main / "eval_planner-warm_start_ratio-1.0.json")
