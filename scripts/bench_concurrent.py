@@ -13,8 +13,15 @@ Per configuration: the medians per episode, the span (barrier to the last proces
 per second of all processes together; the 200-episode estimate is 200 × span / repeats. The configurations run one
 after the other in the same invocation, so their ratios are measured side by side on one card.
 
+With ``--mps`` every configuration of more than one process runs a second time under NVIDIA's Multi-Process
+Service (``nvidia-cuda-mps-control -d``, started before and stopped after that configuration, its pipe and log
+directories under /tmp): without it the card time-slices between the processes' contexts, so their kernels never
+run at the same time and only the idle gaps (host physics, launch latency) are filled; with it the kernels of
+different processes may share the multiprocessors. A machine without the control program gets no MPS rows (said on
+stderr and in the JSON's ``info.mps``). MPS changes none of the card's settings and ends with the configuration.
+
     python scripts/bench_concurrent.py [--procs 1 3] [--agents 12] [--single 36] [--repeats 3] [--fill 50000]
-                                       [--out results/bench_concurrent_<platform>.json]
+                                       [--mps] [--out results/bench_concurrent_<platform>.json]
 """
 from __future__ import annotations
 
@@ -22,6 +29,8 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import shutil
+import subprocess
 import sys
 import time
 
@@ -67,7 +76,34 @@ def _worker(idx, procs, agents, a, barrier, queue):
         queue.put(dict(idx=idx, ok=False, error=f"{type(e).__name__}: {e}"))
 
 
-def run_config(procs: int, agents: int, a: dict) -> dict:
+MPS_DIRS = dict(CUDA_MPS_PIPE_DIRECTORY="/tmp/lira_mps_pipe", CUDA_MPS_LOG_DIRECTORY="/tmp/lira_mps_log")
+
+
+def mps_available() -> bool:
+    return shutil.which("nvidia-cuda-mps-control") is not None
+
+
+def _mps(command: str | None) -> None:
+    """Start (``command`` None: ``-d``) or stop (``"quit"``) the MPS control daemon; the spawned workers inherit
+    its pipe directory through the environment, set here before they start."""
+    for d in MPS_DIRS.values():
+        os.makedirs(d, exist_ok=True)
+    os.environ.update(MPS_DIRS)
+    if command is None:
+        subprocess.run(["nvidia-cuda-mps-control", "-d"], check=True)
+    else:
+        subprocess.run(["nvidia-cuda-mps-control"], input=command + "\n", text=True, check=False)
+        for k in MPS_DIRS:
+            os.environ.pop(k, None)
+
+
+def run_config(procs: int, agents: int, a: dict, mps: bool = False) -> dict:
+    if mps:
+        _mps(None)
+        try:
+            return dict(run_config(procs, agents, a), mps=True)
+        finally:
+            _mps("quit")
     ctx = mp.get_context("spawn")  # a fresh process per program: its own CUDA context, as the session script has
     barrier, queue = ctx.Barrier(procs), ctx.Queue()
     ps = [ctx.Process(target=_worker, args=(i, procs, agents, a, barrier, queue)) for i in range(procs)]
@@ -83,7 +119,7 @@ def run_config(procs: int, agents: int, a: dict) -> dict:
     eps = [e for r in res for e in r["episodes"]]
     med = lambda k: float(sorted(e[k] for e in eps)[len(eps) // 2])  # noqa: E731
     n = a["repeats"]
-    return dict(procs=procs, agents_per_proc=agents, agents=procs * agents, repeats=n, fill=a["fill"],
+    return dict(procs=procs, agents_per_proc=agents, mps=False, agents=procs * agents, repeats=n, fill=a["fill"],
                 device=res[0]["device"], platform=res[0]["platform"], threads_per_proc=res[0]["threads"],
                 collect_s=med("collect_s"), learn_s=med("learn_s"), policy_s=med("policy_s"), env_s=med("env_s"),
                 train_steps=med("train_steps"), warm_s=max(r["warm_s"] for r in res), span_s=span,
@@ -103,6 +139,8 @@ def main():
     ap.add_argument("--task", default="tail3")
     ap.add_argument("--precision", default="highest")
     ap.add_argument("--barrier-timeout", type=float, default=900.0)
+    ap.add_argument("--mps", action="store_true",
+                    help="also run each configuration of several processes under NVIDIA MPS (module docstring)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     for name in ("repeats", "steps", "fill", "candidates", "agents"):
@@ -112,9 +150,14 @@ def main():
         ap.error("--procs and --single take counts of at least 1")
     a = dict(repeats=args.repeats, steps=args.steps, fill=args.fill, candidates=args.candidates, task=args.task,
              precision=args.precision, barrier_timeout=args.barrier_timeout)
+    mps = args.mps and mps_available()
+    if args.mps and not mps:
+        print("--mps: no nvidia-cuda-mps-control on this machine, so no MPS configurations", file=sys.stderr)
+    configs = [(p, args.agents, False) for p in args.procs] + [(1, s, False) for s in args.single]
+    configs += [(p, args.agents, True) for p in args.procs if p > 1 and mps]
     rows = []
-    for procs, agents in [(p, args.agents) for p in args.procs] + [(1, s) for s in args.single]:
-        r = run_config(procs, agents, a)
+    for procs, agents, under_mps in configs:
+        r = run_config(procs, agents, a, mps=under_mps)
         print(json.dumps(r), flush=True)
         rows.append(r)
     base = next((r for r in rows if r["procs"] == 1 and r["agents_per_proc"] == args.agents), None)
@@ -124,18 +167,20 @@ def main():
     out = args.out or f"results/bench_concurrent_{rows[0]['platform']}.json"
     info = dict(device=rows[0]["device"], platform=rows[0]["platform"], cpu_count=os.cpu_count(),
                 precision=args.precision, task=args.task, candidates=args.candidates, steps=args.steps,
-                fill=args.fill, repeats=args.repeats, time=time.strftime("%Y-%m-%dT%H:%M:%S"))
+                fill=args.fill, repeats=args.repeats, mps=("asked, not available" if args.mps and not mps
+                                                           else bool(mps)),
+                time=time.strftime("%Y-%m-%dT%H:%M:%S"))
     from _results import write_results
 
     md = [f"# Programs at once on one card ({info['device']}, {args.task}, precision {args.precision})", "",
           f"Each process: the sweep's trainer, host collection, {args.candidates} candidates, {args.steps} control "
           f"steps, learning one epoch over {args.fill}+ rows per agent; {args.repeats} timed episodes after a "
           "barrier. Medians per episode over processes and repeats; throughput = all agent-episodes / span.", "",
-          "| processes × agents | collect s | policy s | physics s | learn s | span s | agent-episodes/s | "
+          "| processes × agents | MPS | collect s | policy s | physics s | learn s | span s | agent-episodes/s | "
           f"vs 1 × {args.agents} | 200-episode estimate |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['procs']} × {r['agents_per_proc']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | "
+        md.append(f"| {r['procs']} × {r['agents_per_proc']} | {'yes' if r['mps'] else 'no'} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | "
                   f"{r['env_s']:.2f} | {r['learn_s']:.2f} | {r['span_s']:.1f} | {r['agent_episodes_per_s']:.2f} | "
                   + (f"{r['throughput_vs_1_proc']:.2f}× | " if "throughput_vs_1_proc" in r else "– | ")
                   + f"{r['run_200_estimate_s'] / 60:.1f} min |")

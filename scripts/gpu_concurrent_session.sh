@@ -14,6 +14,10 @@
 # s are left; an evaluation-only copy has none) and is skipped by later commands. What comes back: $OUT/concurrent.json (per job: exit code, wall
 # time, episodes done; the card) and the jobs' files (results.tgz, gap_decomposition_gpu.*, slim.tgz.part_*) as one
 # tar in 15-MB parts, $OUT/jobs.tar.part_*: `cat jobs.tar.part_* | tar x` gives NAME/<file> per job.
+# MPS=1 runs the jobs under NVIDIA's Multi-Process Service (nvidia-cuda-mps-control -d, pipe and log directories under
+# /tmp, stopped when the command ends), so that the processes' kernels may share the card instead of taking turns
+# (scripts/bench_concurrent.py --mps measures both); without the control program the jobs run without it, as
+# concurrent.json's "mps" says. Results never depend on it.
 # Without a GPU (a dry run on the CPU) it runs the same way on the CPU's backend.
 set -u
 T0=$(date +%s)
@@ -36,6 +40,20 @@ O=/tmp/concurrent_out; rm -rf "$O"; mkdir -p "$O"
 FRAC=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.85 / $N, 3))")}
 THREADS=$(python3 -c "import os; print(max(1, min(4, (os.cpu_count() or 4) // $N)))")
 CMD_LIMIT=${CMD_LIMIT:-560}
+MPS_ON=0
+if [ "${MPS:-0}" = 1 ]; then
+  if command -v nvidia-cuda-mps-control > /dev/null; then
+    export CUDA_MPS_PIPE_DIRECTORY=/tmp/lira_mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/lira_mps_log
+    mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+    if nvidia-cuda-mps-control -d; then
+      MPS_ON=1; trap 'echo quit | nvidia-cuda-mps-control' EXIT; echo "MPS control daemon started"
+    else
+      echo "MPS=1: nvidia-cuda-mps-control -d failed; the jobs run without MPS"
+    fi
+  else
+    echo "MPS=1: no nvidia-cuda-mps-control on this machine; the jobs run without MPS"
+  fi
+fi
 for name in "${names[@]}"; do
   run="$RUNS/$name"; mkdir -p "$run" "$O/$name"
   if [ -f "$run/.done" ]; then
@@ -65,9 +83,9 @@ for name in "${names[@]}"; do
   ) &
 done
 wait
-python3 - "$O" "$T0" "${names[@]}" <<'PY'
+python3 - "$O" "$T0" "$MPS_ON" "${names[@]}" <<'PY'
 import json, os, re, subprocess, sys, time
-o, t0, names = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+o, t0, mps, names = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1", sys.argv[4:]
 try:
     card = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
                           text=True).stdout.strip() or "cpu"
@@ -81,7 +99,7 @@ for n in names:
     jobs[n] = (dict(status="complete in an earlier command") if st == ["skipped"] else
                dict(exit_code=None if st[0] == "none" else int(st[0]), start_s=int(st[1]) - t0,
                     wall_s=int(st[2]) - int(st[1]), stopped_after_episode=int(ep[-1]) if ep else None))
-out = dict(card=card, jobs=jobs, command_wall_s=int(time.time()) - t0, time=time.strftime("%Y-%m-%dT%H:%M:%S"))
+out = dict(card=card, mps=mps, jobs=jobs, command_wall_s=int(time.time()) - t0, time=time.strftime("%Y-%m-%dT%H:%M:%S"))
 json.dump(out, open(os.path.join(o, "concurrent.json"), "w"), indent=1)
 print(json.dumps(out))
 PY
