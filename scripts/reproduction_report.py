@@ -524,8 +524,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2",
                                                   "results/tail3_ablations/no_lira_no_rnf/tail3",
-                                                  "results/paper1_cpu/no_hrg_200/tail3",
-                                                  "results/paper1_cpu/no_mmb_200/tail3",
+                                                  "results/tail3_ablations/no_hrg/tail3",
+                                                  "results/tail3_ablations/no_mmb/tail3",
                                                   "results/tail4_paper/proposal/tail4",
                                                   "results/tail4_paper/nominal_full/tail4"])
     ap.add_argument("--out", default="results/REPRODUCTION.md")
