@@ -611,7 +611,8 @@ def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: b
         if os.path.isdir(gdir):
             train.append_jsonl(os.path.join(gdir, "invocations.jsonl"), [{
                 "wall_s": time.perf_counter() - t0, "device": device.device_kind,
-                "platform": device.platform, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}])
+                "platform": device.platform, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "machine": train.machine_info()}])
     wall_train = sum(r["wall_s"] for r in train.read_jsonl(os.path.join(gdir, "invocations.jsonl")))
     timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
               "agents": len(g.labels), "collect": g.trainer.config.collect,

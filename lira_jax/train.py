@@ -472,6 +472,44 @@ def _json_default(x):
     raise TypeError(f"not JSON serializable: {type(x).__name__}")
 
 
+def cpu_model() -> str:
+    """The host CPU's model name (``/proc/cpuinfo``; else what ``platform`` knows)."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+@functools.lru_cache(maxsize=1)
+def machine_info() -> dict:
+    """What a wall time depends on besides the card: the host (name, CPU model, CPU count) and the software
+    (python, jax, jaxlib, mujoco). Recorded with every sweep invocation (``invocations.jsonl``), so that timings
+    of runs on different hosts of the same card can be told apart."""
+    import platform
+
+    info = dict(host=platform.node(), cpu=cpu_model(), cpu_count=os.cpu_count(), python=platform.python_version(),
+                jax=jax.__version__)
+    try:
+        import jaxlib
+
+        info["jaxlib"] = jaxlib.__version__
+    except (ImportError, AttributeError):
+        pass
+    try:
+        import mujoco
+
+        info["mujoco"] = mujoco.__version__
+    except ImportError:
+        pass
+    return info
+
+
 def append_jsonl(path: str, rows: Sequence[dict]) -> None:
     """Append rows as complete lines with one ``write`` call, then fsync (a kill never splits a line)."""
     data = "".join(json.dumps(r, default=_json_default) + "\n" for r in rows).encode()

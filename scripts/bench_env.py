@@ -110,17 +110,6 @@ def bench_native(task: str, batch: int, nthread: int, steps: int | None) -> dict
             "ms_per_control_step": 1e3 * wall / steps, "control_steps_per_s": batch * steps / wall}
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return _platform.processor() or _platform.machine()
-
-
 def markdown(res: dict) -> str:
     head = (f"{res['device_kind']} ({res['platform']}), jax {res['jax_version']}, mujoco {res['mujoco_version']}, "
             f"{res['cpu_count']} CPU cores ({res['host_cpu']}), task {res['task']}, matmul precision {res['matmul_precision']}")
@@ -161,12 +150,14 @@ def main(argv=None) -> dict:
     jax.config.update("jax_default_matmul_precision", args.matmul_precision)
     import mujoco
 
+    from lira_jax.train import cpu_model
+
     dev = jax.devices()[0]
     cpu_count = os.cpu_count() or 1
     nthreads = _ints(args.nthreads) if args.nthreads else sorted({1, min(cpu_count, 16)})
     res = {"platform": dev.platform, "device_kind": dev.device_kind, "jax_version": jax.__version__,
            "mujoco_version": mujoco.__version__, "python": _platform.python_version(), "cpu_count": cpu_count,
-           "host_cpu": _cpu_model(),
+           "host_cpu": cpu_model(),
            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None, "matmul_precision": args.matmul_precision,
            "task": args.task, "physics_steps_per_control_step": 5, "runs": [], "mjx_sweep": [],
            "sweep_batch": args.sweep_batch}

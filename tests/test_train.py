@@ -341,6 +341,10 @@ def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path):
     assert _rows(out) == _rows(ref_out)
     inv = [json.loads(l) for l in open(os.path.join(out, "tail3", "main", "invocations.jsonl"))]
     assert len(inv) == 2 and all(r["wall_s"] > 0 for r in inv)
+    import jax  # each invocation names the host and software its wall time came from
+
+    assert all(r["machine"]["jax"] == jax.__version__ and r["machine"]["cpu_count"] == os.cpu_count()
+               and r["machine"]["host"] and r["machine"]["cpu"] for r in inv)
 
 
 def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path):
