@@ -298,7 +298,7 @@ def _final(t3, cond, key, upper=False):
 
 
 def ablation_claims(t3, stats):
-    """The four claims of the ablation section (Tail3), each with an explicit rule; 'not run' without the run.
+    """The five claims of the ablation section (Tail3), each with an explicit rule; 'not run' without the run.
 
     ``stats(task, cond, disturbance)`` -> (robust mean, half-width) of the test returns."""
     out = []
@@ -377,6 +377,37 @@ def ablation_claims(t3, stats):
                     f"Proposal {prop:.3f} (band up to {prop_hi:.3f})", verdict, rule))
     else:
         out.append((name, "no Tail3 `no_hrg` run (with Nominal for the prior's scale)", "not run", rule))
+    # -RNF and -HRG: worse than Proposal under the test disturbances, except the nominal noise
+    name, rule = ("-RNF and -HRG degrade the test performance against Proposal, except under the nominal noise",
+                  "per ablation: holds if its k = 3 and k = 6 test scores are both below Proposal's by more than the "
+                  "larger of their 95 % half-widths, 'partly' if both are below Proposal's means (or one clearly "
+                  "below), else does not hold; the nominal-noise score is shown, not judged; overall: holds if it "
+                  "holds for both, does not hold if for neither (not even partly), else partly; needs test results "
+                  "of no_rnf, no_hrg and Proposal")
+    noisy = ("brownian3", "brownian6")
+    tested_p = t3 and _models(t3, "proposal") > 0
+    parts, verdicts = [], []
+    for c in ("no_rnf", "no_hrg"):
+        if not (have(c) and _models(t3, c) > 0):
+            parts.append(f"{c}: " + ("trained, not tested" if have(c) else "not run"))
+            continue
+        if not tested_p:
+            parts.append(f"{c}: tested, but Proposal is not")
+            continue
+        below = [stats("tail3", "proposal", k)[0] - stats("tail3", c, k)[0] for k in noisy]
+        clear = [b > max(_half(stats("tail3", c, k)[1]), _half(stats("tail3", "proposal", k)[1]))
+                 for b, k in zip(below, noisy)]
+        v = "holds" if all(clear) else "partly" if all(b > 0 for b in below) or any(clear) else "does not hold"
+        verdicts.append(v)
+        parts.append(f"{c} ({_source(t3, c)}): " + ", ".join(
+            f"{k} {_fmt(*stats('tail3', c, k))} (Proposal {_fmt(*stats('tail3', 'proposal', k))})"
+            for k in ("nominal",) + noisy) + f": {v}")
+    if len(verdicts) == 2:
+        verdict = ("holds" if verdicts == ["holds"] * 2 else
+                   "does not hold" if verdicts == ["does not hold"] * 2 else "partly")
+    else:
+        verdict = "not run"
+    out.append((name, "Tail3 " + "; ".join(parts), verdict, rule))
     # -MMB: λ drifts to 1, less robust than Proposal at the strongest disturbance
     name, rule = ("-MMB drifts to λ → 1 and is less robust at the strongest disturbance",
                   f"holds if no_mmb's final λ ≥ {LAMBDA_HIGH} and its k = 6 test score is below Proposal's by more "

@@ -287,6 +287,27 @@ def test_one_no_mmb_seed_has_no_interval_of_its_own_in_the_k6_comparison(tmp_pat
     assert v == "holds", evidence
 
 
+@pytest.mark.parametrize("rnf, hrg, verdict", [
+    ((200, 90, 60), (100, 80, 50), "holds"),  # both clearly below Proposal's 120 ± 12.4 / 95 ± 7.5; nominal not judged
+    ((200, 90, 60), (160, 115, 93), "partly"),  # -HRG below Proposal's means only
+    ((200, 130, 100), (160, 125, 99), "does not hold"),
+    ((200, 90, 60), None, "not run")])  # -HRG trained, not tested
+def test_rnf_and_hrg_degrade_the_test_performance_except_under_the_nominal_noise(tmp_path, rnf, hrg, verdict):
+    dirs = _main_and_ablation(tmp_path, "no_rnf", [rnf])
+    hrg_dir = tmp_path / "cpu2" / "tail3" / "no_hrg"
+    _write_group(str(hrg_dir), "tail3", "no_hrg", seeds=1, episodes=10)
+    if hrg is not None:
+        _write_eval(str(hrg_dir), "tail3", {"no_hrg": [hrg]})
+    t3 = rr.load_runs(dirs + [str(tmp_path / "cpu2" / "tail3")])["tail3"]
+    out = {name: (evidence, v) for name, evidence, v, _ in rr.ablation_claims(
+        t3, lambda task, c, d: tuple(t3["summary"]["stats"].get(c, {}).get(d, (np.nan, np.nan))))}
+    evidence, v = out["-RNF and -HRG degrade the test performance against Proposal, except under the nominal noise"]
+    assert v == verdict, evidence
+    assert f"no_rnf (1 seed): nominal {rnf[0]} (Proposal 150 ± 12), brownian3 {rnf[1]} (Proposal 120 ± 12)" in evidence
+    if hrg is None:
+        assert "no_hrg: trained, not tested" in evidence
+
+
 def test_a_test_with_a_changed_planner_is_reported_beside_the_papers_and_moves_no_claim(tmp_path):
     """eval_planner-*.json (python -m lira_jax.sweep --eval-planner): a table of its own, paper's test → this test
     per condition, its evaluation time in the compute total; the claims are those of the paper's test alone."""
