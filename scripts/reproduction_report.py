@@ -529,7 +529,7 @@ def write(runs, out_path, notes_path):
             devices = ", ".join(sorted({x["device"] for x in mine}))
             conds = mine[0]["conditions"]
             # -HRG's claim reads training only, so its groups may be trained with --no-eval (the CPU seeds were)
-            todo = "not run (its claim reads training only)" if set(conds) <= TRAIN_ONLY else "not yet evaluated"
+            todo = "not run (its own claim reads training only)" if set(conds) <= TRAIN_ONLY else "not yet evaluated"
             lines.append(f"| {t} | {', '.join(conds)} | {devices} | {mine[0]['agents']} | {eps} | "
                          f"{sum(x['wall_s'] for x in mine):.0f} | {todo} |")
             for x in mine:

@@ -223,7 +223,7 @@ def test_compute_table_names_each_rows_conditions_and_a_training_only_no_hrg_gro
     compute = text[text.index("## Compute"):]
     assert "| task | conditions | device |" in compute
     assert "| tail3 | nominal, full, proposal |" in compute and "| tail3 | no_lira |" in compute
-    assert "| tail3 | no_hrg | cpu | 1 | 10 | 900 | not run (its claim reads training only) |" in compute
+    assert "| tail3 | no_hrg | cpu | 1 | 10 | 900 | not run (its own claim reads training only) |" in compute
 
 
 def test_an_ablation_beside_the_main_run_does_not_move_table_performance(tmp_path):
