@@ -429,6 +429,36 @@ def ablation_claims(t3, stats):
     return out
 
 
+def machine_time(runs) -> dict:
+    """{platform: seconds} the runs held their machines: the union of the training commands' intervals
+    (``invocations.jsonl``: each line's end time and wall time; runs that trained at the same time, e.g. two
+    processes on one card, count once), the training time of an evaluated group without such lines, and every
+    evaluation's wall time (the paper's test and tests with a changed planner)."""
+    import datetime
+
+    spans, total = defaultdict(list), defaultdict(float)
+    for r in runs.values():
+        covered = set()
+        for x in r["invocations"]:
+            end = datetime.datetime.fromisoformat(x["time"]).timestamp()
+            spans[x.get("platform", "gpu")].append((end - x["wall_s"], end))
+            covered.update(x.get("conditions", ()))
+        recs = list(r["evals"]) + [ev for v in r.get("variants", {}).values() for ev in v["records"]]
+        for ev in recs:
+            tm = ev.get("timing", {})
+            total[tm.get("platform", "gpu")] += tm.get("eval_wall_s", 0)
+        for ev in r["evals"]:
+            if not {lab["condition"] for lab in ev.get("labels", ())} & covered:
+                tm = ev.get("timing", {})
+                total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0)
+    for platform, iv in spans.items():
+        end = -np.inf
+        for a, b in sorted(iv):
+            total[platform] += max(0.0, b - max(a, end))
+            end = max(end, b)
+    return dict(total)
+
+
 def _changed(ev) -> str:
     """The planner fields an eval record of ``--eval-planner`` changed, as ``field = value, ...``."""
     from lira_jax import report
@@ -512,7 +542,6 @@ def write(runs, out_path, notes_path):
         lines.append(f"| {claim} | {ev} | **{verdict}** | {rule} |")
     lines += ["", "## Compute", "", "| task | conditions | device | agents | episodes | train wall (s) | eval wall (s) |",
               "|---|---|---|---|---|---|---|"]
-    total = defaultdict(float)  # platform -> seconds
     for t, r in runs.items():
         eps = max(x["episode"] for x in r["rows"])
         for ev in r["evals"]:
@@ -520,7 +549,6 @@ def write(runs, out_path, notes_path):
             conds = ", ".join(dict.fromkeys(lab["condition"] for lab in ev.get("labels", ())))
             lines.append(f"| {t} | {conds} | {tm.get('device')} | {tm.get('agents')} | {eps} | "
                          f"{tm.get('train_wall_s', 0):.0f} | {tm.get('eval_wall_s', 0):.0f} |")
-            total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0) + tm.get("eval_wall_s", 0)
         # conditions trained only (their machine was taken back before the evaluation): the wall time from the
         # commands that trained them, a row per group (groups of different runs may have run on different machines)
         inv = [x for x in r["invocations"] if not x["evaluated"]]
@@ -532,18 +560,17 @@ def write(runs, out_path, notes_path):
             todo = "not run (its own claim reads training only)" if set(conds) <= TRAIN_ONLY else "not yet evaluated"
             lines.append(f"| {t} | {', '.join(conds)} | {devices} | {mine[0]['agents']} | {eps} | "
                          f"{sum(x['wall_s'] for x in mine):.0f} | {todo} |")
-            for x in mine:
-                total[x.get("platform", "gpu")] += x["wall_s"]
         for name, v in r.get("variants", {}).items():  # tests with a changed planner: evaluation time only
             for ev in v["records"]:
                 tm = ev.get("timing", {})
                 conds = ", ".join(dict.fromkeys(lab["condition"] for lab in ev.get("labels", ())))
                 lines.append(f"| {t} | {conds} | {tm.get('device')} | {tm.get('agents')} | test with {_changed(ev)} | "
                              f"— | {tm.get('eval_wall_s', 0):.0f} |")
-                total[tm.get("platform", "gpu")] += tm.get("eval_wall_s", 0)
+    total = machine_time(runs)
     gpu = sum(v for p, v in total.items() if p != "cpu")
     lines += ["", f"Total: {gpu:.0f} s of GPU time" + (f" and {total['cpu']:.0f} s of CPU time" if "cpu" in total
-                                                       else "") + " in these runs.", ""]
+                                                       else "") + " in these runs (commands that ran at the same "
+              "time, such as two runs sharing a card, counted once).", ""]
     if os.path.exists(notes_path):
         lines += [open(notes_path).read()]
     with open(out_path, "w") as f:

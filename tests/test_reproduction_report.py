@@ -156,7 +156,27 @@ def test_an_ablation_run_on_another_machine_is_labelled_and_its_cpu_time_counted
     assert verdict == "does not hold"  # λ 0.6 < 0.9 and the gap 1.5 is not above ρ
     assert rr._source(runs["tail3"], "proposal") == "3 seeds, NVIDIA H100 80GB HBM3"
     text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
-    assert "Total: 900 s of GPU time and 4000 s of CPU time in these runs." in text
+    assert "Total: 900 s of GPU time and 4000 s of CPU time in these runs (commands that ran at the same" in text
+
+
+def test_runs_that_shared_a_card_at_the_same_time_count_once_in_the_total(tmp_path):
+    import json
+
+    a, b = tmp_path / "a" / "tail3", tmp_path / "b" / "tail3"
+    _write_group(str(a / "no_hrg"), "tail3", "no_hrg", seeds=1, episodes=10)
+    _write_group(str(b / "main"), "tail3", "no_mmb", seeds=1, episodes=10)
+    # two processes on one card: 500 + 300 s each, at the same time; then b alone for 100 s more
+    for group, lines in ((a / "no_hrg", [(500.0, "2026-12-23T04:26:45"), (300.0, "2026-12-23T04:32:19")]),
+                         (b / "main", [(500.0, "2026-12-23T04:26:45"), (300.0, "2026-12-23T04:32:19"),
+                                       (100.0, "2026-12-23T04:40:00")])):
+        with open(group / "invocations.jsonl", "w") as f:
+            for wall, t in lines:
+                f.write(json.dumps(dict(wall_s=wall, device="NVIDIA H100 80GB HBM3", platform="gpu", time=t)) + "\n")
+    runs = rr.load_runs([str(a), str(b)])
+    assert rr.machine_time(runs) == {"gpu": pytest.approx(900.0)}
+    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    assert "Total: 900 s of GPU time in these runs" in text
+    assert "| 800 | not run (its own claim reads training only) |" in text  # each row keeps its own wall time
 
 
 @pytest.mark.parametrize("hrg_scale, verdict", [(0.19, "partly"), (0.30, "holds"), (0.10, "does not hold")])
