@@ -394,6 +394,11 @@ def ablation_claims(t3, stats):
         if not tested_p:
             parts.append(f"{c}: tested, but Proposal is not")
             continue
+        missing = [k for k in noisy if not (np.isfinite(stats("tail3", c, k)[0])
+                                            and np.isfinite(stats("tail3", "proposal", k)[0]))]
+        if missing:
+            parts.append(f"{c}: no {', '.join(missing)} test score of its own or of Proposal")
+            continue
         below = [stats("tail3", "proposal", k)[0] - stats("tail3", c, k)[0] for k in noisy]
         clear = [b > max(_half(stats("tail3", c, k)[1]), _half(stats("tail3", "proposal", k)[1]))
                  for b, k in zip(below, noisy)]
@@ -430,19 +435,25 @@ def ablation_claims(t3, stats):
 
 
 def machine_time(runs) -> dict:
-    """{platform: seconds} the runs held their machines: the union of the training commands' intervals
-    (``invocations.jsonl``: each line's end time and wall time; runs that trained at the same time, e.g. two
-    processes on one card, count once), the training time of an evaluated group without such lines, and every
-    evaluation's wall time (the paper's test and tests with a changed planner)."""
+    """{platform: seconds} the runs held their machines: the union, per machine, of the training commands'
+    intervals (``invocations.jsonl``: each line's end time and wall time; commands that trained at the same time
+    on one machine, e.g. two processes on one card, count once; a machine is its recorded host, else its device
+    name; a line without an end time counts its wall time alone), the training time of an evaluated group without
+    such lines, and every evaluation's wall time (the paper's test and tests with a changed planner)."""
     import datetime
 
     spans, total = defaultdict(list), defaultdict(float)
     for r in runs.values():
         covered = set()
         for x in r["invocations"]:
-            end = datetime.datetime.fromisoformat(x["time"]).timestamp()
-            spans[x.get("platform", "gpu")].append((end - x["wall_s"], end))
+            platform = x.get("platform", "gpu")
             covered.update(x.get("conditions", ()))
+            if "time" not in x:
+                total[platform] += x["wall_s"]
+                continue
+            end = datetime.datetime.fromisoformat(x["time"]).timestamp()
+            machine = (x.get("machine") or {}).get("host") or x.get("device")
+            spans[(platform, machine)].append((end - x["wall_s"], end))
         recs = list(r["evals"]) + [ev for v in r.get("variants", {}).values() for ev in v["records"]]
         for ev in recs:
             tm = ev.get("timing", {})
@@ -451,7 +462,7 @@ def machine_time(runs) -> dict:
             if not {lab["condition"] for lab in ev.get("labels", ())} & covered:
                 tm = ev.get("timing", {})
                 total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0)
-    for platform, iv in spans.items():
+    for (platform, _), iv in spans.items():
         end = -np.inf
         for a, b in sorted(iv):
             total[platform] += max(0.0, b - max(a, end))

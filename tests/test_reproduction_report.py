@@ -177,6 +177,26 @@ def test_runs_that_shared_a_card_at_the_same_time_count_once_in_the_total(tmp_pa
     text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
     assert "Total: 900 s of GPU time in these runs" in text
     assert "| 800 | not run (its own claim reads training only) |" in text  # each row keeps its own wall time
+    # evaluated: b's eval.json says 900 s of training (its invocations, counted already) and 60 s of testing
+    _write_eval(str(b / "main"), "tail3", {"no_mmb": [(1, 1, 1)]})
+    ev = json.load(open(b / "main" / "eval.json"))
+    ev["timing"] = dict(train_wall_s=900.0, eval_wall_s=60.0, platform="gpu", device="NVIDIA H100 80GB HBM3", agents=1)
+    json.dump(ev, open(b / "main" / "eval.json", "w"))
+    # a group evaluated on another host, with no invocations.jsonl (an older run): its eval record's times count
+    c = tmp_path / "c" / "tail2"
+    _write_group(str(c / "main"), "tail2", "proposal", seeds=1, episodes=10)
+    _write_eval(str(c / "main"), "tail2", {"proposal": [(1, 1, 1)]})
+    ev = json.load(open(c / "main" / "eval.json"))
+    ev["timing"] = dict(train_wall_s=1000.0, eval_wall_s=50.0, platform="gpu", device="NVIDIA H200", agents=1)
+    json.dump(ev, open(c / "main" / "eval.json", "w"))
+    # the same times on two hosts of one card kind are two machines, not one
+    with open(a / "no_hrg" / "invocations.jsonl", "w") as f:
+        for wall, t in ((500.0, "2026-12-23T04:26:45"), (300.0, "2026-12-23T04:32:19")):
+            f.write(json.dumps(dict(wall_s=wall, device="NVIDIA H100 80GB HBM3", platform="gpu", time=t,
+                                    machine=dict(host="other"))) + "\n")
+        f.write(json.dumps(dict(wall_s=7.0, device="NVIDIA H100 80GB HBM3", platform="gpu")) + "\n")  # no time
+    runs = rr.load_runs([str(a), str(b), str(c)])
+    assert rr.machine_time(runs) == {"gpu": pytest.approx(900.0 + 60.0 + 1000.0 + 50.0 + 800.0 + 7.0)}
 
 
 @pytest.mark.parametrize("hrg_scale, verdict", [(0.19, "partly"), (0.30, "holds"), (0.10, "does not hold")])
@@ -311,6 +331,8 @@ def test_one_no_mmb_seed_has_no_interval_of_its_own_in_the_k6_comparison(tmp_pat
     ((200, 90, 60), (100, 80, 50), "holds"),  # both clearly below Proposal's 120 ± 12.4 / 95 ± 7.5; nominal not judged
     ((200, 90, 60), (160, 115, 93), "partly"),  # -HRG below Proposal's means only
     ((200, 130, 100), (160, 125, 99), "does not hold"),
+    ((200, 90, 60), (160, 130, 100), "partly"),  # holds for -RNF, not for -HRG: mixed
+    ((200, 130, 100), (160, 100, 100), "partly"),  # -HRG clearly below at k = 3, above at k = 6: partly; -RNF not
     ((200, 90, 60), None, "not run")])  # -HRG trained, not tested
 def test_rnf_and_hrg_degrade_the_test_performance_except_under_the_nominal_noise(tmp_path, rnf, hrg, verdict):
     dirs = _main_and_ablation(tmp_path, "no_rnf", [rnf])
@@ -326,6 +348,30 @@ def test_rnf_and_hrg_degrade_the_test_performance_except_under_the_nominal_noise
     assert f"no_rnf (1 seed): nominal {rnf[0]} (Proposal 150 ± 12), brownian3 {rnf[1]} (Proposal 120 ± 12)" in evidence
     if hrg is None:
         assert "no_hrg: trained, not tested" in evidence
+
+
+def test_rnf_and_hrg_claim_needs_proposals_test_and_every_disturbance(tmp_path):
+    dirs = _main_and_ablation(tmp_path, "no_rnf", [(200, 90, 60)])
+    hrg_dir = tmp_path / "cpu2" / "tail3" / "no_hrg"
+    _write_group(str(hrg_dir), "tail3", "no_hrg", seeds=1, episodes=10)
+    _write_eval(str(hrg_dir), "tail3", {"no_hrg": [(100, 80, 50)]})
+    t3 = rr.load_runs(dirs + [str(tmp_path / "cpu2" / "tail3")])["tail3"]
+    name = "-RNF and -HRG degrade the test performance against Proposal, except under the nominal noise"
+
+    def verdict(stats):
+        return {n: (e, v) for n, e, v, _ in rr.ablation_claims(t3, stats)}[name]
+
+    full = lambda task, c, d: tuple(t3["summary"]["stats"].get(c, {}).get(d, (np.nan, np.nan)))  # noqa: E731
+    assert verdict(full)[1] == "holds"
+    # no k = 6 score of -HRG: not judged as "does not hold" but as missing
+    ev, v = verdict(lambda task, c, d: (np.nan, np.nan) if (c, d) == ("no_hrg", "brownian6") else full(task, c, d))
+    assert v == "not run" and "no_hrg: no brownian6 test score" in ev, ev
+    # Proposal not tested: nothing to compare with
+    for r in t3["evals"]:
+        r["labels"] = [dict(lab, condition="nominal") if lab["condition"] == "proposal" else lab for lab in r["labels"]]
+    t3.update(rr._summaries(t3["evals"]))
+    ev, v = verdict(full)
+    assert v == "not run" and "no_rnf: tested, but Proposal is not" in ev, ev
 
 
 def test_a_test_with_a_changed_planner_is_reported_beside_the_papers_and_moves_no_claim(tmp_path):
