@@ -486,11 +486,19 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-@functools.lru_cache(maxsize=1)
 def machine_info() -> dict:
     """What a wall time depends on besides the card: the host (name, CPU model, CPU count) and the software
     (python, jax, jaxlib, mujoco). Recorded with every sweep invocation (``invocations.jsonl``), so that timings
-    of runs on different hosts of the same card can be told apart."""
+    of runs on different hosts of the same card can be told apart. Never raises (it is written while a run stops):
+    what cannot be read is left out. A fresh dict each call."""
+    try:
+        return dict(_machine_info())
+    except Exception as e:  # noqa: BLE001  (a record of the host must not turn a checkpointed stop into a crash)
+        return {"error": f"{type(e).__name__}: {e}"}
+
+
+@functools.lru_cache(maxsize=1)
+def _machine_info() -> dict:
     import platform
 
     info = dict(host=platform.node(), cpu=cpu_model(), cpu_count=os.cpu_count(), python=platform.python_version(),

@@ -14,11 +14,11 @@ per second of all processes together; the 200-episode estimate is 200 × span / 
 after the other in the same invocation, so their ratios are measured side by side on one card.
 
 With ``--mps`` every configuration of more than one process runs a second time under NVIDIA's Multi-Process
-Service (``nvidia-cuda-mps-control -d``, started before and stopped after that configuration, its pipe and log
-directories under /tmp): without it the card time-slices between the processes' contexts, so their kernels never
+Service (``nvidia-cuda-mps-control -d``, one daemon started after the plain configurations and stopped after the
+last MPS one, its pipe and log directories under /tmp; a daemon left by a killed run is stopped first): without it the card time-slices between the processes' contexts, so their kernels never
 run at the same time and only the idle gaps (host physics, launch latency) are filled; with it the kernels of
-different processes may share the multiprocessors. A machine without the control program gets no MPS rows (said on
-stderr and in the JSON's ``info.mps``). MPS changes none of the card's settings and ends with the configuration.
+different processes may share the multiprocessors. A machine without the control program, or whose daemon does not
+start, gets no MPS rows (said on stderr and in the JSON's ``info.mps``). MPS changes none of the card's settings and ends with the benchmark.
 
     python scripts/bench_concurrent.py [--procs 1 3] [--agents 12] [--single 36] [--repeats 3] [--fill 50000]
                                        [--mps] [--out results/bench_concurrent_<platform>.json]
@@ -83,27 +83,31 @@ def mps_available() -> bool:
     return shutil.which("nvidia-cuda-mps-control") is not None
 
 
-def _mps(command: str | None) -> None:
-    """Start (``command`` None: ``-d``) or stop (``"quit"``) the MPS control daemon; the spawned workers inherit
-    its pipe directory through the environment, set here before they start."""
+def mps_start() -> str | None:
+    """Start the MPS control daemon (after stopping one a killed earlier run may have left); the spawned workers
+    inherit its pipe directory through the environment, set here before they start. None, or why it failed (the
+    environment is then restored, so the workers run without MPS)."""
     for d in MPS_DIRS.values():
         os.makedirs(d, exist_ok=True)
     os.environ.update(MPS_DIRS)
-    if command is None:
-        subprocess.run(["nvidia-cuda-mps-control", "-d"], check=True)
-    else:
-        subprocess.run(["nvidia-cuda-mps-control"], input=command + "\n", text=True, check=False)
-        for k in MPS_DIRS:
-            os.environ.pop(k, None)
+    subprocess.run(["nvidia-cuda-mps-control"], input="quit\n", text=True, capture_output=True, check=False)
+    r = subprocess.run(["nvidia-cuda-mps-control", "-d"], capture_output=True, text=True, check=False)
+    if r.returncode == 0:
+        return None
+    mps_stop()
+    return f"nvidia-cuda-mps-control -d exited with {r.returncode}: {(r.stderr or r.stdout).strip()}"
+
+
+def mps_stop() -> None:
+    subprocess.run(["nvidia-cuda-mps-control"], input="quit\n", text=True, capture_output=True, check=False)
+    for k in MPS_DIRS:
+        os.environ.pop(k, None)
 
 
 def run_config(procs: int, agents: int, a: dict, mps: bool = False) -> dict:
+    """One configuration; ``mps``: the caller has started the MPS daemon (``mps_start``), only recorded here."""
     if mps:
-        _mps(None)
-        try:
-            return dict(run_config(procs, agents, a), mps=True)
-        finally:
-            _mps("quit")
+        return dict(run_config(procs, agents, a), mps=True)
     ctx = mp.get_context("spawn")  # a fresh process per program: its own CUDA context, as the session script has
     barrier, queue = ctx.Barrier(procs), ctx.Queue()
     ps = [ctx.Process(target=_worker, args=(i, procs, agents, a, barrier, queue)) for i in range(procs)]
@@ -150,16 +154,30 @@ def main():
         ap.error("--procs and --single take counts of at least 1")
     a = dict(repeats=args.repeats, steps=args.steps, fill=args.fill, candidates=args.candidates, task=args.task,
              precision=args.precision, barrier_timeout=args.barrier_timeout)
-    mps = args.mps and mps_available()
-    if args.mps and not mps:
-        print("--mps: no nvidia-cuda-mps-control on this machine, so no MPS configurations", file=sys.stderr)
+    mps_note = "not asked"
+    if args.mps:
+        mps_note = "yes" if mps_available() else "asked, but no nvidia-cuda-mps-control on this machine"
     configs = [(p, args.agents, False) for p in args.procs] + [(1, s, False) for s in args.single]
-    configs += [(p, args.agents, True) for p in args.procs if p > 1 and mps]
     rows = []
     for procs, agents, under_mps in configs:
         r = run_config(procs, agents, a, mps=under_mps)
         print(json.dumps(r), flush=True)
         rows.append(r)
+    mps_configs = [(p, args.agents) for p in args.procs if p > 1] if mps_note == "yes" else []
+    if mps_configs:  # one daemon for all of them, after the plain configurations
+        err = mps_start()
+        if err:
+            mps_note = f"asked, but the daemon did not start ({err})"
+        else:
+            try:
+                for procs, agents in mps_configs:
+                    r = run_config(procs, agents, a, mps=True)
+                    print(json.dumps(r), flush=True)
+                    rows.append(r)
+            finally:
+                mps_stop()
+    if args.mps and mps_note != "yes":
+        print(f"--mps: {mps_note}; no MPS configurations", file=sys.stderr)
     base = next((r for r in rows if r["procs"] == 1 and r["agents_per_proc"] == args.agents), None)
     for r in rows:
         if base:
@@ -167,8 +185,7 @@ def main():
     out = args.out or f"results/bench_concurrent_{rows[0]['platform']}.json"
     info = dict(device=rows[0]["device"], platform=rows[0]["platform"], cpu_count=os.cpu_count(),
                 precision=args.precision, task=args.task, candidates=args.candidates, steps=args.steps,
-                fill=args.fill, repeats=args.repeats, mps=("asked, not available" if args.mps and not mps
-                                                           else bool(mps)),
+                fill=args.fill, repeats=args.repeats, mps=mps_note,
                 time=time.strftime("%Y-%m-%dT%H:%M:%S"))
     from _results import write_results
 

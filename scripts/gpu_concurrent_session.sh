@@ -45,9 +45,12 @@ if [ "${MPS:-0}" = 1 ]; then
   if command -v nvidia-cuda-mps-control > /dev/null; then
     export CUDA_MPS_PIPE_DIRECTORY=/tmp/lira_mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/lira_mps_log
     mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+    # a daemon left by a command that was killed (no EXIT trap on SIGKILL) is stopped first
+    echo quit | nvidia-cuda-mps-control > /dev/null 2>&1 && sleep 1
     if nvidia-cuda-mps-control -d; then
       MPS_ON=1; trap 'echo quit | nvidia-cuda-mps-control' EXIT; echo "MPS control daemon started"
     else
+      unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
       echo "MPS=1: nvidia-cuda-mps-control -d failed; the jobs run without MPS"
     fi
   else
