@@ -104,10 +104,7 @@ def mps_stop() -> None:
         os.environ.pop(k, None)
 
 
-def run_config(procs: int, agents: int, a: dict, mps: bool = False) -> dict:
-    """One configuration; ``mps``: the caller has started the MPS daemon (``mps_start``), only recorded here."""
-    if mps:
-        return dict(run_config(procs, agents, a), mps=True)
+def run_config(procs: int, agents: int, a: dict) -> dict:
     ctx = mp.get_context("spawn")  # a fresh process per program: its own CUDA context, as the session script has
     barrier, queue = ctx.Barrier(procs), ctx.Queue()
     ps = [ctx.Process(target=_worker, args=(i, procs, agents, a, barrier, queue)) for i in range(procs)]
@@ -157,12 +154,14 @@ def main():
     mps_note = "not asked"
     if args.mps:
         mps_note = "yes" if mps_available() else "asked, but no nvidia-cuda-mps-control on this machine"
-    configs = [(p, args.agents, False) for p in args.procs] + [(1, s, False) for s in args.single]
     rows = []
-    for procs, agents, under_mps in configs:
-        r = run_config(procs, agents, a, mps=under_mps)
+
+    def record(r):
         print(json.dumps(r), flush=True)
         rows.append(r)
+
+    for procs, agents in [(p, args.agents) for p in args.procs] + [(1, s) for s in args.single]:
+        record(run_config(procs, agents, a))
     mps_configs = [(p, args.agents) for p in args.procs if p > 1] if mps_note == "yes" else []
     if mps_configs:  # one daemon for all of them, after the plain configurations
         err = mps_start()
@@ -170,10 +169,8 @@ def main():
             mps_note = f"asked, but the daemon did not start ({err})"
         else:
             try:
-                for procs, agents in mps_configs:
-                    r = run_config(procs, agents, a, mps=True)
-                    print(json.dumps(r), flush=True)
-                    rows.append(r)
+                for procs, agents in mps_configs:  # the daemon is up: the workers spawned here are its clients
+                    record(dict(run_config(procs, agents, a), mps=True))
             finally:
                 mps_stop()
     if args.mps and mps_note != "yes":

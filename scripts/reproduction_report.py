@@ -126,6 +126,11 @@ def _invocations(group_dir, metrics, ev):
             for r in read_jsonl(path)]
 
 
+def _conditions(ev) -> list:
+    """The conditions an eval record tested, in its labels' order."""
+    return list(dict.fromkeys(lab["condition"] for lab in ev.get("labels", ())))
+
+
 def _source(run, cond):
     """How many seeds of ``cond`` the run has and the devices that trained them, e.g. "12 seeds, NVIDIA H100 80GB
     HBM3" or "1 seed, cpu" (a run trained on another machine than the 12-seed GPU runs is told apart), and any
@@ -459,7 +464,7 @@ def machine_time(runs) -> dict:
             tm = ev.get("timing", {})
             total[tm.get("platform", "gpu")] += tm.get("eval_wall_s", 0)
         for ev in r["evals"]:
-            if not {lab["condition"] for lab in ev.get("labels", ())} & covered:
+            if not set(_conditions(ev)) & covered:
                 tm = ev.get("timing", {})
                 total[tm.get("platform", "gpu")] += tm.get("train_wall_s", 0)
     for (platform, _), iv in spans.items():
@@ -557,8 +562,7 @@ def write(runs, out_path, notes_path):
         eps = max(x["episode"] for x in r["rows"])
         for ev in r["evals"]:
             tm = ev.get("timing", {})
-            conds = ", ".join(dict.fromkeys(lab["condition"] for lab in ev.get("labels", ())))
-            lines.append(f"| {t} | {conds} | {tm.get('device')} | {tm.get('agents')} | {eps} | "
+            lines.append(f"| {t} | {', '.join(_conditions(ev))} | {tm.get('device')} | {tm.get('agents')} | {eps} | "
                          f"{tm.get('train_wall_s', 0):.0f} | {tm.get('eval_wall_s', 0):.0f} |")
         # conditions trained only (their machine was taken back before the evaluation): the wall time from the
         # commands that trained them, a row per group (groups of different runs may have run on different machines)
@@ -574,8 +578,7 @@ def write(runs, out_path, notes_path):
         for name, v in r.get("variants", {}).items():  # tests with a changed planner: evaluation time only
             for ev in v["records"]:
                 tm = ev.get("timing", {})
-                conds = ", ".join(dict.fromkeys(lab["condition"] for lab in ev.get("labels", ())))
-                lines.append(f"| {t} | {conds} | {tm.get('device')} | {tm.get('agents')} | test with {_changed(ev)} | "
+                lines.append(f"| {t} | {', '.join(_conditions(ev))} | {tm.get('device')} | {tm.get('agents')} | test with {_changed(ev)} | "
                              f"— | {tm.get('eval_wall_s', 0):.0f} |")
     total = machine_time(runs)
     gpu = sum(v for p, v in total.items() if p != "cpu")

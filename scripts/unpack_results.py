@@ -1,6 +1,6 @@
 """Put what a GPU command brought back under ``results/``: the small files of a run, in the layout the reports read.
 
-    python scripts/unpack_results.py SOURCE DEST [--force]
+    python scripts/unpack_results.py SOURCE DEST [--job NAME] [--force]
 
 SOURCE is what came back through ``$OUT``: a ``results.tgz`` of ``scripts/gpu_paper_run.sh`` (also through
 ``gpu_paper_session.sh``), or a job directory of ``scripts/gpu_concurrent_session.sh``'s ``jobs.tar`` (``NAME/``, with
@@ -9,7 +9,8 @@ SOURCE is what came back through ``$OUT``: a ``results.tgz`` of ``scripts/gpu_pa
 repository, e.g. ``results/tail3_ablations/no_rnf``: ``sweep.json``, ``<task>/summary.md`` and figures, and per group
 ``metrics.jsonl.gz`` (gzipped, as the committed runs are), ``eval*.json`` and ``invocations.jsonl``. Checkpoints and
 evaluation-only copies are never unpacked (too large for the repository). The gap decomposition, where there is one,
-goes beside ``sweep.json``. An existing DEST is refused unless ``--force`` (then files are replaced, none deleted).
+goes beside ``sweep.json``. An existing DEST is refused unless ``--force`` (then files are replaced and none deleted,
+except a plain ``metrics.jsonl`` where the gzipped one is written: the readers take the plain file first).
 Afterwards run ``python -m lira_jax.report DEST/<task>`` to redraw the figures and ``scripts/reproduction_report.py``.
 """
 from __future__ import annotations
@@ -23,6 +24,11 @@ import sys
 import tarfile
 
 SKIP_DIRS = ("checkpoints",)
+
+
+def _kept(name: str) -> bool:
+    """A job's file worth unpacking: its run's tarball and its gap decomposition (not its log or slim copy)."""
+    return name == "results.tgz" or name.startswith("gap_decomposition_gpu.")
 
 
 def _members(tar: tarfile.TarFile):
@@ -46,7 +52,7 @@ def unpack_tgz(data: bytes, dest: str) -> list[str]:
                 path += ".gz"
                 body = gzip.compress(body, compresslevel=9, mtime=0)
                 stale = path[:-3]
-                if os.path.exists(stale):  # an older unpacked, un-gzipped copy would shadow nothing but confuse
+                if os.path.exists(stale):  # train.read_jsonl reads a plain metrics.jsonl before the .gz beside it
                     os.remove(stale)
             with open(path, "wb") as f:
                 f.write(body)
@@ -57,8 +63,7 @@ def unpack_tgz(data: bytes, dest: str) -> list[str]:
 def _job_files(source: str, job: str | None) -> dict[str, bytes]:
     """{file name: bytes} of one job (results.tgz, gap_decomposition_gpu.*), or {"results.tgz": ...} for a tarball."""
     if os.path.isdir(source):
-        return {n: open(os.path.join(source, n), "rb").read() for n in os.listdir(source)
-                if n == "results.tgz" or n.startswith("gap_decomposition_gpu.")}
+        return {n: open(os.path.join(source, n), "rb").read() for n in os.listdir(source) if _kept(n)}
     if source.endswith((".tgz", ".tar.gz")):
         return {"results.tgz": open(source, "rb").read()}
     if job is None:
@@ -73,7 +78,7 @@ def _job_files(source: str, job: str | None) -> dict[str, bytes]:
                 out[parts_[1]] = tar.extractfile(m).read()
     if not out:
         raise SystemExit(f"{source}: no job {job!r} in it")
-    return {n: b for n, b in out.items() if n == "results.tgz" or n.startswith("gap_decomposition_gpu.")}
+    return {n: b for n, b in out.items() if _kept(n)}
 
 
 def main(argv=None):
