@@ -595,7 +595,8 @@ def write(runs, out_path, notes_path):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2",
-                                                  "results/tail3_ablations/no_lira_no_rnf/tail3",
+                                                  "results/tail3_ablations/no_lira/tail3",
+                                                  "results/tail3_ablations/no_rnf/tail3",
                                                   "results/tail3_ablations/no_hrg/tail3",
                                                   "results/tail3_ablations/no_mmb/tail3",
                                                   "results/tail4_paper/proposal/tail4",
