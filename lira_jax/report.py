@@ -81,7 +81,9 @@ def planner_changes(overrides: dict) -> str:
     return ", ".join(f"{k} = {v}" for k, v in overrides.items())
 
 
-def _sorted_conditions(conds):
+def sorted_conditions(conds):
+    """The distinct conditions in the paper's order (``ORDER``: the three methods, then the ablations), others after
+    it alphabetically."""
     return sorted(set(conds), key=lambda c: (ORDER.index(c) if c in ORDER else len(ORDER), c))
 
 
@@ -140,7 +142,7 @@ def plot_curves(cur, run_dir):
     paths = []
     for key, label in CURVES:
         fig, ax = plt.subplots(figsize=(6.0, 3.6))
-        for c in _sorted_conditions(cur):
+        for c in sorted_conditions(cur):
             x, m, h = cur[c][key]
             ax.plot(x, m, label=c)
             ax.fill_between(x, m - h, m + h, alpha=0.25)
@@ -160,7 +162,7 @@ def plot_curves(cur, run_dir):
 
 def plot_test(summary, run_dir):
     plt = _plt()
-    conds = _sorted_conditions(summary["iqm"])
+    conds = sorted_conditions(summary["iqm"])
     names = list(next(iter(summary["iqm"].values())))
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     width = 0.8 / max(len(conds), 1)
@@ -235,7 +237,7 @@ def test_table(summ) -> list:
     names = list(next(iter(summ["iqm"].values())))
     head = "| condition | " + " | ".join(names) + (" | eq:metric |" if "metric_stats" in summ else " |")
     lines = [head, "|" + "---|" * (len(names) + 1 + ("metric_stats" in summ))]
-    for c in _sorted_conditions(summ["iqm"]):
+    for c in sorted_conditions(summ["iqm"]):
         cells = [_fmt(*summ["stats"][c][n]) for n in names]
         if "metric_stats" in summ:
             cells.append(_fmt(*summ["metric_stats"][c]))
@@ -252,7 +254,7 @@ def write_summary(run_dir: str) -> str:
     figs = plot_curves(cur, run_dir)
     summ = eval_summary(evals)
     lines = [f"# {task}: LiRA sweep summary", ""]
-    conds = _sorted_conditions(cur)
+    conds = sorted_conditions(cur)
     n_seeds = {c: len({r['seed'] for r in rows if r['condition'] == c}) for c in conds}
     n_ep = {c: max(r["episode"] for r in rows if r["condition"] == c) for c in conds}
     lines += ["| condition | seeds | episodes | final score (mean ± 95 % CI over seeds) | final λ | final gap |",
@@ -268,7 +270,7 @@ def write_summary(run_dir: str) -> str:
         lines += ["**Diverged training** (a non-finite loss, λ, gap, disturbance scale or score; the seed is left "
                   "out of the curves and λ statistics from that episode on):", ""]
         lines += [f"- {c}: " + ", ".join(f"seed {s} from episode {e}" for s, e in sorted(bad[c].items()))
-                  for c in _sorted_conditions(bad)]
+                  for c in sorted_conditions(bad)]
         lines.append("")
     if summ is not None:
         lines += ["## Test performance (Table \"performance\")", "",

@@ -1,0 +1,109 @@
+"""scripts/failure_modes.py: which models barely move at test, the paired and count tests, and the seed clustering
+(issue 6)."""
+import importlib.util
+import json
+import os
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location("failure_modes", os.path.join(ROOT, "scripts", "failure_modes.py"))
+fm = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(fm)
+
+DISTS = ("nominal", "brownian3", "brownian6")
+
+
+def _group(root, task, cond, levels, gamma):
+    """A tested group: per seed s, 30 test returns around levels[s] on each disturbance (IQM = levels[s] exactly:
+    symmetric noise), and metrics rows with γ = gamma[s] over 100 episodes."""
+    os.makedirs(root, exist_ok=True)
+    rng = np.random.default_rng(0)
+    ev = {"labels": [dict(task=task, condition=cond, seed=s) for s in range(len(levels))], "returns": {}}
+    for j, d in enumerate(DISTS):
+        per = []
+        for lv in levels:
+            noise = rng.normal(size=15)
+            per.append((lv * (1 - 0.2 * j) + np.concatenate([noise, -noise])).tolist())
+        ev["returns"][d] = per
+    with open(os.path.join(root, "eval.json"), "w") as f:
+        json.dump(ev, f)
+    with open(os.path.join(root, "metrics.jsonl"), "w") as f:
+        for s in range(len(levels)):
+            for e in range(1, 101):
+                f.write(json.dumps(dict(task=task, condition=cond, seed=s, episode=e, gamma=gamma[s])) + "\n")
+
+
+def test_barely_moving_counts_pairs_clustering_and_the_gamma_marker(tmp_path):
+    walk, fail = 150.0, 0.0
+    # seeds 0 and 1 fail in both conditions that can walk (clustering); Proposal fails also on seed 2
+    prop = [fail, fail, fail] + [walk] * 9
+    abl = [fail, fail] + [walk + 20] * 10
+    _group(str(tmp_path / "a" / "tail3" / "main"), "tail3", "proposal", prop, [0.5, 0.5, 0.0] + [0.0] * 9)
+    _group(str(tmp_path / "a" / "tail3" / "full"), "tail3", "full", [-2.0] * 12, [0.0] * 12)  # stands still
+    _group(str(tmp_path / "b" / "tail3" / "no_rnf"), "tail3", "no_rnf", abl, [0.4, 0.4] + [0.01] * 10)
+    task, scores, rows = fm.load([str(tmp_path / "a" / "tail3"), str(tmp_path / "b" / "tail3")])
+    assert task == "tail3" and scores["proposal"][3] == pytest.approx([150, 120, 90])
+    rec = fm.analyse(scores, rows, threshold=30, gamma_window=(21, 100), gamma_cut=0.25, permutations=2000)
+    c = rec["conditions"]
+    assert list(c) == ["full", "proposal", "no_rnf"]  # the paper's order
+    assert c["proposal"]["barely_moving"] == [0, 1, 2] and c["no_rnf"]["barely_moving"] == [0, 1]
+    assert len(c["full"]["barely_moving"]) == 12 and c["full"]["walking_mean"]["nominal"] is None
+    assert c["no_rnf"]["walking_mean"]["nominal"] == pytest.approx(170)
+    pair = rec["pairs"]["no_rnf"]["nominal"]
+    assert "full" not in rec["pairs"]  # no walking model: no comparison
+    assert pair["higher"] == 10 and pair["of"] == 12 and pair["median_diff"] == pytest.approx(20)
+    assert pair["wilcoxon_p"] < 0.01
+    assert 0.5 < rec["fisher"]["no_rnf"] <= 1.0 and rec["fisher"]["pooled:no_rnf"] == rec["fisher"]["no_rnf"]
+    sc = rec["seed_clustering"]
+    assert sc["conditions"] == ["proposal", "no_rnf"] and sc["failures_per_seed"][:3] == [2, 2, 1]
+    assert sc["statistic"] == 2 and sc["p"] < 0.05  # failing together on two seeds is unlikely by chance
+    gm = rec["gamma_marker"]
+    assert set(gm["mean_gamma"]) == {"proposal", "no_rnf"}  # Full stands still: left out
+    assert gm["high_gamma"] == dict(barely_moving=4, walking=0) and gm["low_gamma"] == dict(barely_moving=1, walking=19)
+
+
+def test_scattered_failures_do_not_cluster(tmp_path):
+    walk, fail = 150.0, 0.0
+    p = [fail if s in (0, 1) else walk for s in range(12)]
+    a = [fail if s in (5, 6) else walk for s in range(12)]
+    _group(str(tmp_path / "tail3" / "main"), "tail3", "proposal", p, [0.0] * 12)
+    _group(str(tmp_path / "tail3" / "no_hrg"), "tail3", "no_hrg", a, [0.0] * 12)
+    task, scores, rows = fm.load([str(tmp_path / "tail3")])
+    rec = fm.analyse(scores, rows, threshold=30, gamma_window=(21, 100), gamma_cut=0.25, permutations=2000)
+    assert rec["seed_clustering"]["statistic"] == 0 and rec["seed_clustering"]["p"] == 1.0
+    assert "gamma_marker" not in rec  # γ identically 0: no MMB
+
+
+def test_bad_input_is_refused(tmp_path, capsys):
+    _group(str(tmp_path / "x" / "tail3" / "main"), "tail3", "proposal", [1.0] * 3, [0.0] * 3)
+    _group(str(tmp_path / "y" / "tail3" / "main"), "tail3", "proposal", [1.0] * 3, [0.0] * 3)
+    with pytest.raises(SystemExit, match="already comes from"):
+        fm.load([str(tmp_path / "x" / "tail3"), str(tmp_path / "y" / "tail3")])
+    _group(str(tmp_path / "z" / "tail2" / "main"), "tail2", "nominal", [1.0] * 3, [0.0] * 3)
+    with pytest.raises(SystemExit, match="mixes tasks"):
+        fm.load([str(tmp_path / "x" / "tail3"), str(tmp_path / "z" / "tail2")])
+    with pytest.raises(SystemExit, match="no such directory"):
+        fm.load([str(tmp_path / "nowhere")])
+    for argv, msg in ((["--permutations", "0"], "--permutations"), (["--gamma-window", "50", "10"], "--gamma-window"),
+                      (["--out", "x.md"], "--out")):
+        with pytest.raises(SystemExit) as e:
+            fm.main(argv)
+        assert e.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_the_committed_tables_are_what_the_script_writes(tmp_path):
+    """results/failure_modes_tail3.json is regenerated from the committed runs (the numbers in the notes)."""
+    committed = os.path.join(ROOT, "results", "failure_modes_tail3.json")
+    with open(committed) as f:
+        rec = json.load(f)
+    cwd = os.getcwd()
+    try:
+        os.chdir(ROOT)
+        fm.main(["--out", str(tmp_path / "f.json"), "--permutations", str(rec["seed_clustering"]["permutations"])])
+    finally:
+        os.chdir(cwd)
+    with open(tmp_path / "f.json") as f:
+        again = json.load(f)
+    assert again == rec
