@@ -22,6 +22,7 @@ start, gets no MPS rows (said on stderr and in the JSON's ``info.mps``). MPS cha
 
     python scripts/bench_concurrent.py [--procs 1 3] [--agents 12] [--single 36] [--repeats 3] [--fill 50000]
                                        [--mps] [--out results/bench_concurrent_<platform>.json]
+    python scripts/bench_concurrent.py --configs 1x36 2x18 3x12 ...   (exactly these; ratios against the first 1xA)
 """
 from __future__ import annotations
 
@@ -127,12 +128,23 @@ def run_config(procs: int, agents: int, a: dict) -> dict:
                 agent_episodes_per_s=procs * agents * n / span, run_200_estimate_s=200 * span / n)
 
 
+def parse_config(text: str, ap) -> tuple[int, int]:
+    """``"PxA"`` (or ``P×A``) as ``(processes, agents per process)``, both at least 1; else a usage error."""
+    parts = text.lower().replace("×", "x").split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) >= 1 for p in parts):
+        ap.error(f"--configs {text!r}: expected PROCESSESxAGENTS with both at least 1, e.g. 2x18")
+    return int(parts[0]), int(parts[1])
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--procs", type=int, nargs="+", default=[1, 3], help="process counts, each × --agents")
     ap.add_argument("--agents", type=int, default=12, help="agents per process (a condition's 12 seeds)")
     ap.add_argument("--single", type=int, nargs="*", default=[36],
                     help="also these agent counts as one program in one process (none: leave out)")
+    ap.add_argument("--configs", nargs="+", default=None, metavar="PxA",
+                    help="exactly these configurations, PROCESSES x AGENTS each (e.g. 1x36 2x18 3x12: the 36 agents "
+                         "of Tail3 as one, two or three programs), instead of --procs/--agents/--single")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--fill", type=int, default=50_000, help="buffer rows per agent for the learning timing")
@@ -149,6 +161,10 @@ def main():
             ap.error(f"--{name} must be at least 1 (got {getattr(args, name)})")
     if any(p < 1 for p in args.procs) or any(s < 1 for s in args.single):
         ap.error("--procs and --single take counts of at least 1")
+    if args.configs is not None:
+        configs = [parse_config(c, ap) for c in args.configs]
+    else:
+        configs = [(p, args.agents) for p in args.procs] + [(1, s) for s in args.single]
     a = dict(repeats=args.repeats, steps=args.steps, fill=args.fill, candidates=args.candidates, task=args.task,
              precision=args.precision, barrier_timeout=args.barrier_timeout)
     mps_note = "not asked"
@@ -160,9 +176,9 @@ def main():
         print(json.dumps(r), flush=True)
         rows.append(r)
 
-    for procs, agents in [(p, args.agents) for p in args.procs] + [(1, s) for s in args.single]:
+    for procs, agents in configs:
         record(run_config(procs, agents, a))
-    mps_configs = [(p, args.agents) for p in args.procs if p > 1] if mps_note == "yes" else []
+    mps_configs = [(p, n) for p, n in configs if p > 1] if mps_note == "yes" else []
     if mps_configs:  # one daemon for all of them, after the plain configurations
         err = mps_start()
         if err:
@@ -175,7 +191,9 @@ def main():
                 mps_stop()
     if args.mps and mps_note != "yes":
         print(f"--mps: {mps_note}; no MPS configurations", file=sys.stderr)
-    base = next((r for r in rows if r["procs"] == 1 and r["agents_per_proc"] == args.agents), None)
+    # the ratios' baseline: one process of --agents agents, or with --configs the first one-process configuration
+    base_agents = args.agents if args.configs is None else next((n for p, n in configs if p == 1), None)
+    base = next((r for r in rows if r["procs"] == 1 and r["agents_per_proc"] == base_agents), None)
     for r in rows:
         if base:
             r["throughput_vs_1_proc"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
@@ -191,7 +209,7 @@ def main():
           f"steps, learning one epoch over {args.fill}+ rows per agent; {args.repeats} timed episodes after a "
           "barrier. Medians per episode over processes and repeats; throughput = all agent-episodes / span.", "",
           "| processes × agents | MPS | collect s | policy s | physics s | learn s | span s | agent-episodes/s | "
-          f"vs 1 × {args.agents} | 200-episode estimate |",
+          f"vs 1 × {base['agents_per_proc'] if base else args.agents} | 200-episode estimate |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['procs']} × {r['agents_per_proc']} | {'yes' if r['mps'] else 'no'} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | "

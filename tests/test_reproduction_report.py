@@ -199,6 +199,29 @@ def test_runs_that_shared_a_card_at_the_same_time_count_once_in_the_total(tmp_pa
     assert rr.machine_time(runs) == {"gpu": pytest.approx(900.0 + 60.0 + 1000.0 + 50.0 + 800.0 + 7.0)}
 
 
+def test_an_earlier_sample_is_in_the_compute_table_and_total_but_not_in_the_claims(tmp_path):
+    import json
+
+    now, first = tmp_path / "now" / "tail3", tmp_path / "first" / "tail3"
+    _write_group(str(now / "no_rnf"), "tail3", "no_rnf", seeds=1, episodes=10)
+    _write_eval(str(now / "no_rnf"), "tail3", {"no_rnf": [(5, 4, 3)]})
+    _write_group(str(first / "no_rnf"), "tail3", "no_rnf", seeds=1, episodes=10)  # trained, never tested
+    for group, wall, t in ((now / "no_rnf", 400.0, "2026-12-23T19:00:00"), (first / "no_rnf", 700.0,
+                                                                             "2026-12-21T10:00:00")):
+        with open(group / "invocations.jsonl", "w") as f:
+            f.write(json.dumps(dict(wall_s=wall, device="NVIDIA H200", platform="gpu", time=t)) + "\n")
+    runs, earlier = rr.load_runs([str(now)]), rr.load_runs([str(first)])
+    with pytest.raises(SystemExit, match="already come from"):  # as runs of the claims they would clash
+        rr.load_runs([str(now), str(first)])
+    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"), earlier)).read()
+    assert "| tail3 | no_rnf (earlier sample, not in the claims) | NVIDIA H200 | 1 | 10 | 700 | not tested |" in text
+    assert "Total: 1100 s of GPU time" in text  # its time counts
+    assert f"in the compute table only: `{first}` (tail3)" in text
+    alone = open(rr.write(runs, str(tmp_path / "R2.md"), str(tmp_path / "no_notes.md"))).read()
+    assert alone.split("## Compute")[0] == text.split("## Compute")[0].replace(
+        f"Earlier samples of the same protocol, in the compute table only: `{first}` (tail3)\n\n", "")
+
+
 @pytest.mark.parametrize("hrg_scale, verdict", [(0.19, "partly"), (0.30, "holds"), (0.10, "does not hold")])
 def test_the_hrg_claim_needs_a_scale_above_proposals_band_not_a_tie_with_its_mean(hrg_scale, verdict):
     # one -HRG seed against three Proposal seeds whose scales spread 0.15-0.23 (mean 0.19, 95 % band to ~0.29):
