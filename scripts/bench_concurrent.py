@@ -131,7 +131,7 @@ def run_config(procs: int, agents: int, a: dict) -> dict:
 def parse_config(text: str, ap) -> tuple[int, int]:
     """``"PxA"`` (or ``P×A``) as ``(processes, agents per process)``, both at least 1; else a usage error."""
     parts = text.lower().replace("×", "x").split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) >= 1 for p in parts):
+    if len(parts) != 2 or not all(p.strip().isdecimal() and p.strip().isascii() and int(p) >= 1 for p in parts):
         ap.error(f"--configs {text!r}: expected PROCESSESxAGENTS with both at least 1, e.g. 2x18")
     return int(parts[0]), int(parts[1])
 
@@ -209,7 +209,7 @@ def main():
           f"steps, learning one epoch over {args.fill}+ rows per agent; {args.repeats} timed episodes after a "
           "barrier. Medians per episode over processes and repeats; throughput = all agent-episodes / span.", "",
           "| processes × agents | MPS | collect s | policy s | physics s | learn s | span s | agent-episodes/s | "
-          f"vs 1 × {base['agents_per_proc'] if base else args.agents} | 200-episode estimate |",
+          (f"vs 1 × {base['agents_per_proc']} | " if base else "vs one process | ") + "200-episode estimate |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['procs']} × {r['agents_per_proc']} | {'yes' if r['mps'] else 'no'} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | "

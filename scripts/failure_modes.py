@@ -44,7 +44,8 @@ DEFAULT_RUNS = ["results/tail3_paper/tail3", "results/tail3_ablations/no_lira/ta
 
 def load(dirs):
     """``(task, {condition: {seed: [IQM per disturbance]}}, {condition: {seed: [metrics rows]}})`` of the groups below
-    ``dirs`` that were tested. Raises SystemExit on a condition given twice or on more than one task."""
+    ``dirs`` that were tested. A condition may be split over several groups (seed ranges); SystemExit on a model (condition
+    and seed) tested twice, on more than one task, or on no tested group."""
     from lira_jax import report, statistics
 
     scores, rows, tasks, where = {}, {}, set(), {}
@@ -57,9 +58,10 @@ def load(dirs):
             for i, lab in enumerate(ev["labels"]):
                 c, s = lab["condition"], int(lab["seed"])
                 tasks.add(lab["task"])
-                if c in where and where[c] != g:
-                    raise SystemExit(f"{g}: condition {c} already comes from {where[c]}; pass each condition once")
-                where[c] = g
+                # a condition may come from several groups (seed ranges of different commands), a model once
+                if (c, s) in where:
+                    raise SystemExit(f"{g}: {c} seed {s} was tested in {where[(c, s)]} already; pass each model once")
+                where[(c, s)] = g
                 scores.setdefault(c, {})[s] = [float(statistics.iqm(np.asarray(ev["returns"][k][i])))
                                                for k in DISTURBANCES]
             for r in metrics:
@@ -79,6 +81,19 @@ def seed_clustering(fail: dict, rng, permutations: int):
     s0 = stat(m)
     hits = sum(stat(np.array([rng.permutation(r) for r in m])) >= s0 for _ in range(permutations))
     return m.sum(0).tolist(), s0, (hits + 1) / (permutations + 1)
+
+
+def _pairs(a, b) -> dict:
+    """Per test disturbance, condition ``a`` against Proposal ``b`` (``[seeds, 3]`` per-model IQMs of the same seed
+    indices): how many pairs are higher, the median difference and the Wilcoxon signed-rank p (None if all equal)."""
+    from scipy import stats as st
+
+    out = {}
+    for j, k in enumerate(DISTURBANCES):
+        d = a[:, j] - b[:, j]
+        out[k] = dict(higher=int((d > 0).sum()), of=len(d), median_diff=float(np.median(d)),
+                      wilcoxon_p=float(st.wilcoxon(d).pvalue) if np.any(d != 0) else None)
+    return out
 
 
 def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, permutations: int):
@@ -105,19 +120,16 @@ def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, p
             if c == "proposal" or not (~fails[c]).any():
                 continue
             common = sorted(set(seeds[c]) & set(seeds["proposal"]))
-            a = np.array([scores[c][s] for s in common])
-            b = np.array([scores["proposal"][s] for s in common])
-            pair = {}
-            for j, k in enumerate(DISTURBANCES):
-                d = a[:, j] - b[:, j]
-                pair[k] = dict(higher=int((d > 0).sum()), of=len(common), median_diff=float(np.median(d)),
-                               wilcoxon_p=float(st.wilcoxon(d).pvalue) if np.any(d != 0) else None)
-            out["pairs"][c] = pair
+            if not common:  # no shared initial networks: no pairs (the counts below still compare)
+                out["pairs"][c] = {k: dict(higher=0, of=0, median_diff=None, wilcoxon_p=None) for k in DISTURBANCES}
+            else:
+                out["pairs"][c] = _pairs(np.array([scores[c][s] for s in common]),
+                                         np.array([scores["proposal"][s] for s in common]))
             cf = int(fails[c].sum())
             out["fisher"][c] = float(st.fisher_exact([[p_fail, len(seeds["proposal"]) - p_fail],
                                                       [cf, len(seeds[c]) - cf]]).pvalue)
         pooled = [c for c in LIGHT_ROBUST_ABLATIONS if c in conds]
-        if pooled:
+        if pooled:  # Proposal against the light-robust ablations together
             cf = int(sum(fails[c].sum() for c in pooled))
             n = sum(len(seeds[c]) for c in pooled)
             out["fisher"]["pooled:" + ",".join(pooled)] = float(st.fisher_exact(
@@ -132,12 +144,15 @@ def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, p
     lo, hi = gamma_window
     table, per_model = [[0, 0], [0, 0]], {}
     for c in walkers:  # a condition whose models all stand still (Full, −LiRA) says nothing of the marker
-        g = {s: [r["gamma"] for r in rows.get(c, {}).get(s, []) if lo <= r["episode"] <= hi] for s in seeds[c]}
-        if not all(g.values()) or max(max(v) for v in g.values()) == 0.0:
-            continue  # no metrics for that window, or no MMB (γ = 0 by construction)
+        g = {s: [r.get("gamma") for r in rows.get(c, {}).get(s, []) if lo <= r["episode"] <= hi] for s in seeds[c]}
+        g = {s: np.array([x for x in v if x is not None], float) for s, v in g.items()}
+        if not all(v.size for v in g.values()) or np.nanmax(np.concatenate(list(g.values()))) == 0.0:
+            continue  # no γ for that window, or no MMB (γ = 0 by construction)
         per_model[c] = {}
         for s, f in zip(seeds[c], fails[c]):
             gm = float(np.mean(g[s]))
+            if not np.isfinite(gm):  # a diverged model's γ: neither high nor low
+                continue
             per_model[c][s] = round(gm, 4)
             table[int(gm <= gamma_cut)][int(not f)] += 1
     if per_model:
@@ -153,13 +168,17 @@ def markdown(task, rec, dirs):
     md = [f"# Models that barely move at test — {task} (issue 6)", "",
           f"`python scripts/failure_modes.py` over {', '.join(f'`{d}`' for d in dirs)}. Per model: the IQM of its 30 "
           f"test returns per disturbance (nominal noise / k = 3 / k = 6); a model *barely moves* when all three are "
-          f"below {t:g}.", "", "## Per seed", "",
-          "| condition | " + " | ".join(f"seed {s}" for s in rec["conditions"][next(iter(rec["conditions"]))]["seeds"])
-          + " | barely moving |",
-          "|---|" + "---|" * (len(rec["conditions"][next(iter(rec["conditions"]))]["seeds"]) + 1)]
+          f"below {t:g}.", "", "## Per seed", ""]
+    all_seeds = sorted({s for r in rec["conditions"].values() for s in r["seeds"]})
+    md += ["| condition | " + " | ".join(f"seed {s}" for s in all_seeds) + " | barely moving |",
+           "|---|" + "---|" * (len(all_seeds) + 1)]
     for c, r in rec["conditions"].items():
         cells = []
-        for i, s in enumerate(r["seeds"]):
+        for s in all_seeds:  # a seed this condition lacks: an empty cell
+            if s not in r["seeds"]:
+                cells.append("")
+                continue
+            i = r["seeds"].index(s)
             v = "/".join(f"{r['iqm'][k][i]:.0f}" for k in DISTURBANCES)
             cells.append(f"**{v}**" if s in r["barely_moving"] else v)
         md.append(f"| {c} | " + " | ".join(cells) + f" | {len(r['barely_moving'])} of {r['n']} |")
@@ -175,8 +194,9 @@ def markdown(task, rec, dirs):
                "| condition | nominal: higher, median Δ, p | k = 3 | k = 6 | barely moving vs Proposal: Fisher p |",
                "|---|---|---|---|---|"]
         for c, pair in rec["pairs"].items():
-            cells = [f"{pair[k]['higher']}/{pair[k]['of']}, {pair[k]['median_diff']:+.0f}, "
-                     + (f"{pair[k]['wilcoxon_p']:.3f}" if pair[k]["wilcoxon_p"] is not None else "–")
+            cells = [("no shared seeds" if not pair[k]["of"] else
+                      f"{pair[k]['higher']}/{pair[k]['of']}, {pair[k]['median_diff']:+.0f}, "
+                      + (f"{pair[k]['wilcoxon_p']:.3f}" if pair[k]["wilcoxon_p"] is not None else "–"))
                      for k in DISTURBANCES]
             md.append(f"| {c} | " + " | ".join(cells) + f" | {rec['fisher'][c]:.2f} |")
         for k, p in rec["fisher"].items():

@@ -607,6 +607,22 @@ def write(runs, out_path, notes_path, earlier=None):
     return out_path
 
 
+def check_earlier(runs, earlier, run_dirs, earlier_dirs) -> None:
+    """SystemExit unless every ``--earlier`` directory differs from the ``--runs`` ones and each of its conditions is
+    one that ``--runs`` has for that task (an earlier sample of a condition the claims use; else its time would be
+    counted twice or it would be no earlier sample of anything)."""
+    same = sorted({os.path.realpath(d) for d in earlier_dirs} & {os.path.realpath(d) for d in run_dirs})
+    if same:
+        raise SystemExit(f"--earlier {', '.join(same)}: also given in --runs; pass each directory once")
+    for t, r in earlier.items():
+        have = {x["condition"] for x in runs.get(t, {}).get("rows", [])}
+        extra = sorted({x["condition"] for x in r["rows"]} - have)
+        if extra:
+            raise SystemExit(f"--earlier {r['dir']}: {t} {', '.join(extra)} not in --runs; an earlier sample needs "
+                             f"its condition's current run there (--runs has {', '.join(sorted(have)) or 'none'}; a bare "
+                             f"--earlier leaves the earlier samples out)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", default=["results/tail3_paper/tail3", "results/tail2_paper/tail2",
@@ -625,6 +641,7 @@ def main():
     args = ap.parse_args()
     runs = load_runs(args.runs)
     earlier = load_runs(args.earlier) if args.earlier else {}
+    check_earlier(runs, earlier, args.runs, args.earlier or [])
     print(write(runs, args.out, args.notes, earlier))
 
 

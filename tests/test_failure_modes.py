@@ -15,12 +15,14 @@ _spec.loader.exec_module(fm)
 DISTS = ("nominal", "brownian3", "brownian6")
 
 
-def _group(root, task, cond, levels, gamma):
-    """A tested group: per seed s, 30 test returns around levels[s] on each disturbance (IQM = levels[s] exactly:
-    symmetric noise), and metrics rows with γ = gamma[s] over 100 episodes."""
+def _group(root, task, cond, levels, gamma, seeds=None):
+    """A tested group: per seed seeds[i] (default 0, 1, ...), 30 test returns around levels[i] on each disturbance
+    (IQM = levels[i] exactly: symmetric noise), and metrics rows with γ = gamma[i] over 100 episodes (a γ of None:
+    rows without the field)."""
     os.makedirs(root, exist_ok=True)
     rng = np.random.default_rng(0)
-    ev = {"labels": [dict(task=task, condition=cond, seed=s) for s in range(len(levels))], "returns": {}}
+    seeds = list(range(len(levels))) if seeds is None else seeds
+    ev = {"labels": [dict(task=task, condition=cond, seed=s) for s in seeds], "returns": {}}
     for j, d in enumerate(DISTS):
         per = []
         for lv in levels:
@@ -30,9 +32,10 @@ def _group(root, task, cond, levels, gamma):
     with open(os.path.join(root, "eval.json"), "w") as f:
         json.dump(ev, f)
     with open(os.path.join(root, "metrics.jsonl"), "w") as f:
-        for s in range(len(levels)):
+        for s, g in zip(seeds, gamma):
             for e in range(1, 101):
-                f.write(json.dumps(dict(task=task, condition=cond, seed=s, episode=e, gamma=gamma[s])) + "\n")
+                row = dict(task=task, condition=cond, seed=s, episode=e)
+                f.write(json.dumps(row if g is None else dict(row, gamma=g)) + "\n")
 
 
 def test_barely_moving_counts_pairs_clustering_and_the_gamma_marker(tmp_path):
@@ -58,7 +61,8 @@ def test_barely_moving_counts_pairs_clustering_and_the_gamma_marker(tmp_path):
     assert 0.5 < rec["fisher"]["no_rnf"] <= 1.0 and rec["fisher"]["pooled:no_rnf"] == rec["fisher"]["no_rnf"]
     sc = rec["seed_clustering"]
     assert sc["conditions"] == ["proposal", "no_rnf"] and sc["failures_per_seed"][:3] == [2, 2, 1]
-    assert sc["statistic"] == 2 and sc["p"] < 0.05  # failing together on two seeds is unlikely by chance
+    # failing together on both of no_rnf's failing seeds: by chance C(3,2) / C(12,2) = 3/66 of the shuffles
+    assert sc["statistic"] == 2 and sc["p"] == pytest.approx(3 / 66, abs=0.015)
     gm = rec["gamma_marker"]
     assert set(gm["mean_gamma"]) == {"proposal", "no_rnf"}  # Full stands still: left out
     assert gm["high_gamma"] == dict(barely_moving=4, walking=0) and gm["low_gamma"] == dict(barely_moving=1, walking=19)
@@ -76,10 +80,36 @@ def test_scattered_failures_do_not_cluster(tmp_path):
     assert "gamma_marker" not in rec  # γ identically 0: no MMB
 
 
+def test_a_condition_split_over_seed_ranges_unequal_seed_sets_and_missing_or_nonfinite_gamma(tmp_path):
+    walk, fail = 150.0, 0.0
+    # Proposal as two seed ranges (two commands, --seed-offset 3); -HRG has seeds 0-3 only, -MMB shares none
+    _group(str(tmp_path / "a" / "tail3" / "main"), "tail3", "proposal", [fail, walk, walk], [0.5, 0.0, float("nan")])
+    _group(str(tmp_path / "b" / "tail3" / "main"), "tail3", "proposal", [walk, fail, walk], [0.0, 0.6, 0.0],
+           seeds=[3, 4, 5])
+    _group(str(tmp_path / "c" / "tail3" / "no_hrg"), "tail3", "no_hrg", [fail, walk, walk, walk], [None] * 4)
+    _group(str(tmp_path / "d" / "tail3" / "main"), "tail3", "no_mmb", [walk, walk], [0.0, 0.0], seeds=[8, 9])
+    dirs = [str(tmp_path / x / "tail3") for x in "abcd"]
+    task, scores, rows = fm.load(dirs)
+    assert sorted(scores["proposal"]) == [0, 1, 2, 3, 4, 5]
+    rec = fm.analyse(scores, rows, threshold=30, gamma_window=(21, 100), gamma_cut=0.25, permutations=200)
+    assert rec["conditions"]["proposal"]["barely_moving"] == [0, 4]
+    assert rec["pairs"]["no_hrg"]["nominal"]["of"] == 4 and rec["pairs"]["no_mmb"]["nominal"]["of"] == 0
+    assert "seed_clustering" not in rec  # no seed that all three walking conditions share: no test
+    gm = rec["gamma_marker"]
+    assert set(gm["mean_gamma"]) == {"proposal"}  # -HRG's rows have no γ; -MMB's is 0: no MMB
+    assert "2" not in gm["mean_gamma"]["proposal"] and 2 not in gm["mean_gamma"]["proposal"]  # NaN: left out
+    assert gm["high_gamma"] == dict(barely_moving=2, walking=0) and gm["low_gamma"] == dict(barely_moving=0, walking=3)
+    md = "\n".join(fm.markdown(task, rec, dirs))
+    header = next(line for line in md.splitlines() if line.startswith("| condition | seed 0"))
+    assert header.count("seed ") == 8  # the union of the seeds: 0-5, 8, 9
+    mmb = next(line for line in md.splitlines() if line.startswith("| no_mmb | "))
+    assert mmb.count("|") == header.count("|") and "no shared seeds" in md
+
+
 def test_bad_input_is_refused(tmp_path, capsys):
     _group(str(tmp_path / "x" / "tail3" / "main"), "tail3", "proposal", [1.0] * 3, [0.0] * 3)
     _group(str(tmp_path / "y" / "tail3" / "main"), "tail3", "proposal", [1.0] * 3, [0.0] * 3)
-    with pytest.raises(SystemExit, match="already comes from"):
+    with pytest.raises(SystemExit, match="was tested in .* already"):
         fm.load([str(tmp_path / "x" / "tail3"), str(tmp_path / "y" / "tail3")])
     _group(str(tmp_path / "z" / "tail2" / "main"), "tail2", "nominal", [1.0] * 3, [0.0] * 3)
     with pytest.raises(SystemExit, match="mixes tasks"):

@@ -217,6 +217,11 @@ def test_an_earlier_sample_is_in_the_compute_table_and_total_but_not_in_the_clai
     assert "| tail3 | no_rnf (earlier sample, not in the claims) | NVIDIA H200 | 1 | 10 | 700 | not tested |" in text
     assert "Total: 1100 s of GPU time" in text  # its time counts
     assert f"in the compute table only: `{first}` (tail3)" in text
+    rr.check_earlier(runs, earlier, [str(now)], [str(first)])  # a sample of a condition the claims use: fine
+    with pytest.raises(SystemExit, match="also given in --runs"):
+        rr.check_earlier(runs, earlier, [str(now)], [str(now) + "/"])
+    with pytest.raises(SystemExit, match="no_rnf not in --runs"):
+        rr.check_earlier({}, earlier, [], [str(first)])
     alone = open(rr.write(runs, str(tmp_path / "R2.md"), str(tmp_path / "no_notes.md"))).read()
     assert alone.split("## Compute")[0] == text.split("## Compute")[0].replace(
         f"Earlier samples of the same protocol, in the compute table only: `{first}` (tail3)\n\n", "")
