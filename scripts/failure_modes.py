@@ -14,6 +14,8 @@ k = 6) are below ``--threshold`` (default 30 return units; Full's and −LiRA's 
 - whether the barely-moving models gather on seed indices: a permutation test that shuffles each condition's
   models over the seeds (``--permutations``, fixed random seed), statistic Σ_seeds C(failures at that seed, 2),
   over the conditions with at least one walking model;
+- the training return over the first episodes (``--early-window``, default 1–10) against whether a model barely moves
+  (Mann-Whitney), and whether that early return is set by the seed index (Friedman's test over the conditions);
 - MMB's γ as a marker: each model's mean γ over ``--gamma-window`` episodes against whether it barely moves, over
   the conditions that train with MMB (γ not identically 0) and have a walking model, with Fisher's exact p at
   ``--gamma-cut``.
@@ -96,7 +98,40 @@ def _pairs(a, b) -> dict:
     return out
 
 
-def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, permutations: int):
+def _early_return(rows, seeds, fails, walkers, shared, window):
+    """The training return over the first episodes (``window``) as a predictor: its mean per model, barely moving or
+    not (Mann-Whitney p), over the conditions with a walking model; and whether it is set by the seed index (the
+    initial networks): Friedman's test with the seeds as treatments and the conditions as blocks, over the seeds that
+    all those conditions share. None without the rows."""
+    from scipy import stats as st
+
+    lo, hi = window
+    per, fail_flags, vals = {}, [], []
+    for c in walkers:
+        got = {s: [r["score"] for r in rows.get(c, {}).get(s, []) if lo <= r["episode"] <= hi and "score" in r]
+               for s in seeds[c]}
+        if not all(got.values()):
+            return None
+        per[c] = {s: float(np.mean(v)) for s, v in got.items()}
+        fail_flags += [bool(f) for f in fails[c]]
+        vals += [per[c][s] for s in seeds[c]]
+    if not per:
+        return None
+    f, v = np.array(fail_flags), np.array(vals)
+    out = dict(window=[lo, hi], conditions=list(per), mean_return=dict(
+        barely_moving=float(v[f].mean()) if f.any() else None, walking=float(v[~f].mean()) if (~f).any() else None),
+        per_model={c: {s: round(x, 2) for s, x in m.items()} for c, m in per.items()})
+    if f.any() and (~f).any():
+        out["mannwhitney_p"] = float(st.mannwhitneyu(v[f], v[~f]).pvalue)
+    if len(per) >= 2 and len(shared) >= 3:
+        table = np.array([[per[c][s] for s in shared] for c in per])  # [conditions, seeds]
+        out["by_seed"] = dict(seeds=shared, seed_mean=table.mean(0).round(2).tolist(),
+                              friedman_p=float(st.friedmanchisquare(*table.T).pvalue))
+    return out
+
+
+def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, permutations: int,
+            early_window=(1, 10)):
     """The record written to JSON (see the module docstring)."""
     from scipy import stats as st
 
@@ -141,6 +176,9 @@ def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, p
         counts, stat, p = seed_clustering(fail_on, np.random.default_rng(0), permutations)
         out["seed_clustering"] = dict(conditions=walkers, seeds=shared, failures_per_seed=counts, statistic=stat,
                                       p=p, permutations=permutations)
+    early = _early_return(rows, seeds, fails, walkers, shared, early_window)
+    if early:
+        out["early_return"] = early
     lo, hi = gamma_window
     table, per_model = [[0, 0], [0, 0]], {}
     for c in walkers:  # a condition whose models all stand still (Full, −LiRA) says nothing of the marker
@@ -210,6 +248,20 @@ def markdown(task, rec, dirs):
                f"{dict(zip(sc['seeds'], sc['failures_per_seed']))}; statistic Σ C(k, 2) = {sc['statistic']}; "
                f"permutation p = {sc['p']:.4f} ({sc['permutations']} shuffles of each condition's models over the "
                f"seeds)."]
+    er = rec.get("early_return")
+    if er:
+        lo, hi = er["window"]
+        mr = er["mean_return"]
+        fmt = lambda x: "–" if x is None else f"{x:.1f}"  # noqa: E731
+        md += ["", f"## The training return over episodes {lo}–{hi}", "",
+               f"Mean per model over {', '.join(er['conditions'])}: {fmt(mr['barely_moving'])} for the models that "
+               f"barely move at test, {fmt(mr['walking'])} for the others"
+               + (f" (Mann-Whitney p = {er['mannwhitney_p']:.2g})" if "mannwhitney_p" in er else "") + "."]
+        if "by_seed" in er:
+            bs = er["by_seed"]
+            md += ["", "By seed index, the mean over those conditions: " + ", ".join(
+                f"{s}: {m:.1f}" for s, m in zip(bs["seeds"], bs["seed_mean"]))
+                + f"; Friedman's test of a seed effect (conditions as blocks): p = {bs['friedman_p']:.2g}."]
     gm = rec.get("gamma_marker")
     if gm:
         md += ["", "## MMB's γ as a marker", "",
@@ -228,17 +280,21 @@ def main(argv=None):
     ap.add_argument("--threshold", type=float, default=30.0)
     ap.add_argument("--gamma-window", type=int, nargs=2, default=[21, 100], metavar=("FIRST", "LAST"))
     ap.add_argument("--gamma-cut", type=float, default=0.25)
+    ap.add_argument("--early-window", type=int, nargs=2, default=[1, 10], metavar=("FIRST", "LAST"),
+                    help="the first episodes whose training return is read as a predictor")
     ap.add_argument("--permutations", type=int, default=100_000)
     args = ap.parse_args(argv)
     if args.permutations < 1:
         ap.error(f"--permutations {args.permutations}: must be at least 1")
     if args.gamma_window[0] > args.gamma_window[1] or args.gamma_window[0] < 1:
         ap.error(f"--gamma-window {args.gamma_window}: expected FIRST <= LAST, both >= 1")
+    if args.early_window[0] > args.early_window[1] or args.early_window[0] < 1:
+        ap.error(f"--early-window {args.early_window}: expected FIRST <= LAST, both >= 1")
     if not args.out.endswith(".json"):
         ap.error(f"--out {args.out}: expected a .json path (the .md is written beside it)")
     task, scores, rows = load(args.runs)
     rec = analyse(scores, rows, threshold=args.threshold, gamma_window=args.gamma_window, gamma_cut=args.gamma_cut,
-                  permutations=args.permutations)
+                  permutations=args.permutations, early_window=args.early_window)
     rec.update(task=task, runs=args.runs)
     write_results(args.out, rec, markdown(task, rec, args.runs))
 

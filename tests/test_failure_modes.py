@@ -15,7 +15,7 @@ _spec.loader.exec_module(fm)
 DISTS = ("nominal", "brownian3", "brownian6")
 
 
-def _group(root, task, cond, levels, gamma, seeds=None):
+def _group(root, task, cond, levels, gamma, seeds=None, score=None):
     """A tested group: per seed seeds[i] (default 0, 1, ...), 30 test returns around levels[i] on each disturbance
     (IQM = levels[i] exactly: symmetric noise), and metrics rows with γ = gamma[i] over 100 episodes (a γ of None:
     rows without the field)."""
@@ -32,9 +32,11 @@ def _group(root, task, cond, levels, gamma, seeds=None):
     with open(os.path.join(root, "eval.json"), "w") as f:
         json.dump(ev, f)
     with open(os.path.join(root, "metrics.jsonl"), "w") as f:
-        for s, g in zip(seeds, gamma):
+        for i, (s, g) in enumerate(zip(seeds, gamma)):
             for e in range(1, 101):
                 row = dict(task=task, condition=cond, seed=s, episode=e)
+                if score is not None:  # a training return that grows by score[i] per episode
+                    row["score"] = score[i] * e
                 f.write(json.dumps(row if g is None else dict(row, gamma=g)) + "\n")
 
 
@@ -43,9 +45,12 @@ def test_barely_moving_counts_pairs_clustering_and_the_gamma_marker(tmp_path):
     # seeds 0 and 1 fail in both conditions that can walk (clustering); Proposal fails also on seed 2
     prop = [fail, fail, fail] + [walk] * 9
     abl = [fail, fail] + [walk + 20] * 10
-    _group(str(tmp_path / "a" / "tail3" / "main"), "tail3", "proposal", prop, [0.5, 0.5, 0.0] + [0.0] * 9)
-    _group(str(tmp_path / "a" / "tail3" / "full"), "tail3", "full", [-2.0] * 12, [0.0] * 12)  # stands still
-    _group(str(tmp_path / "b" / "tail3" / "no_rnf"), "tail3", "no_rnf", abl, [0.4, 0.4] + [0.01] * 10)
+    start = [0.0, 0.0, 1.0] + [2.0 + 0.1 * s for s in range(9)]  # the failing seeds start slowly in both
+    _group(str(tmp_path / "a" / "tail3" / "main"), "tail3", "proposal", prop, [0.5, 0.5, 0.0] + [0.0] * 9,
+           score=start)
+    _group(str(tmp_path / "a" / "tail3" / "full"), "tail3", "full", [-2.0] * 12, [0.0] * 12, score=[0.0] * 12)
+    _group(str(tmp_path / "b" / "tail3" / "no_rnf"), "tail3", "no_rnf", abl, [0.4, 0.4] + [0.01] * 10,
+           score=start)
     task, scores, rows = fm.load([str(tmp_path / "a" / "tail3"), str(tmp_path / "b" / "tail3")])
     assert task == "tail3" and scores["proposal"][3] == pytest.approx([150, 120, 90])
     rec = fm.analyse(scores, rows, threshold=30, gamma_window=(21, 100), gamma_cut=0.25, permutations=2000)
@@ -63,6 +68,10 @@ def test_barely_moving_counts_pairs_clustering_and_the_gamma_marker(tmp_path):
     assert sc["conditions"] == ["proposal", "no_rnf"] and sc["failures_per_seed"][:3] == [2, 2, 1]
     # failing together on both of no_rnf's failing seeds: by chance C(3,2) / C(12,2) = 3/66 of the shuffles
     assert sc["statistic"] == 2 and sc["p"] == pytest.approx(3 / 66, abs=0.015)
+    er = rec["early_return"]  # the mean over episodes 1-10 of score[i] * e is 5.5 * score[i]
+    assert er["conditions"] == ["proposal", "no_rnf"] and er["per_model"]["proposal"][2] == pytest.approx(5.5)
+    assert er["mean_return"]["barely_moving"] == pytest.approx(5.5 / 5) and er["mannwhitney_p"] < 0.01
+    assert er["by_seed"]["seed_mean"][:3] == pytest.approx([0.0, 0.0, 5.5]) and er["by_seed"]["friedman_p"] < 0.05
     gm = rec["gamma_marker"]
     assert set(gm["mean_gamma"]) == {"proposal", "no_rnf"}  # Full stands still: left out
     assert gm["high_gamma"] == dict(barely_moving=4, walking=0) and gm["low_gamma"] == dict(barely_moving=1, walking=19)
@@ -95,6 +104,7 @@ def test_a_condition_split_over_seed_ranges_unequal_seed_sets_and_missing_or_non
     assert rec["conditions"]["proposal"]["barely_moving"] == [0, 4]
     assert rec["pairs"]["no_hrg"]["nominal"]["of"] == 4 and rec["pairs"]["no_mmb"]["nominal"]["of"] == 0
     assert "seed_clustering" not in rec  # no seed that all three walking conditions share: no test
+    assert "early_return" not in rec  # no training returns in these rows
     gm = rec["gamma_marker"]
     assert set(gm["mean_gamma"]) == {"proposal"}  # -HRG's rows have no γ; -MMB's is 0: no MMB
     assert "2" not in gm["mean_gamma"]["proposal"] and 2 not in gm["mean_gamma"]["proposal"]  # NaN: left out
@@ -117,6 +127,7 @@ def test_bad_input_is_refused(tmp_path, capsys):
     with pytest.raises(SystemExit, match="no such directory"):
         fm.load([str(tmp_path / "nowhere")])
     for argv, msg in ((["--permutations", "0"], "--permutations"), (["--gamma-window", "50", "10"], "--gamma-window"),
+                      (["--early-window", "0", "10"], "--early-window"),
                       (["--out", "x.md"], "--out")):
         with pytest.raises(SystemExit) as e:
             fm.main(argv)
