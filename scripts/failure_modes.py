@@ -150,7 +150,8 @@ def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, p
                                          for j, k in enumerate(DISTURBANCES)})
     out = dict(threshold=threshold, conditions=per_cond, pairs={}, fisher={})
     if "proposal" in conds:
-        p_fail = int(fails["proposal"].sum())
+        p_fail, p_n = int(fails["proposal"].sum()), len(seeds["proposal"])
+        fisher = lambda cf, n: float(st.fisher_exact([[p_fail, p_n - p_fail], [cf, n - cf]]).pvalue)  # noqa: E731
         for c in conds:
             if c == "proposal" or not (~fails[c]).any():
                 continue
@@ -160,15 +161,11 @@ def analyse(scores, rows, *, threshold: float, gamma_window, gamma_cut: float, p
             else:
                 out["pairs"][c] = _pairs(np.array([scores[c][s] for s in common]),
                                          np.array([scores["proposal"][s] for s in common]))
-            cf = int(fails[c].sum())
-            out["fisher"][c] = float(st.fisher_exact([[p_fail, len(seeds["proposal"]) - p_fail],
-                                                      [cf, len(seeds[c]) - cf]]).pvalue)
+            out["fisher"][c] = fisher(int(fails[c].sum()), len(seeds[c]))
         pooled = [c for c in LIGHT_ROBUST_ABLATIONS if c in conds]
         if pooled:  # Proposal against the light-robust ablations together
-            cf = int(sum(fails[c].sum() for c in pooled))
-            n = sum(len(seeds[c]) for c in pooled)
-            out["fisher"]["pooled:" + ",".join(pooled)] = float(st.fisher_exact(
-                [[p_fail, len(seeds["proposal"]) - p_fail], [cf, n - cf]]).pvalue)
+            out["fisher"]["pooled:" + ",".join(pooled)] = fisher(int(sum(fails[c].sum() for c in pooled)),
+                                                                 sum(len(seeds[c]) for c in pooled))
     walkers = [c for c in conds if (~fails[c]).any()]
     shared = sorted(set.intersection(*(set(seeds[c]) for c in walkers))) if walkers else []
     if len(walkers) >= 2 and shared:

@@ -509,10 +509,11 @@ def _variant_tables(runs) -> list:
     return lines
 
 
-def _compute_rows(t, r, note=""):
+def _compute_rows(t, r, earlier=False):
     """The compute table's rows of one task's run: per evaluated group its train and eval wall, per group trained
-    only the wall of the commands that trained it, per test with a changed planner its eval wall; ``note`` follows
-    the conditions (an earlier sample's rows say so)."""
+    only the wall of the commands that trained it, per test with a changed planner its eval wall. An ``earlier``
+    sample's rows say so after their conditions, and its untested groups read "not tested"."""
+    note = " (earlier sample, not in the claims)" if earlier else ""
     lines = []
     eps = max(x["episode"] for x in r["rows"])
     for ev in r["evals"]:
@@ -527,8 +528,12 @@ def _compute_rows(t, r, note=""):
         devices = ", ".join(sorted({x["device"] for x in mine}))
         conds = mine[0]["conditions"]
         # -HRG's claim reads training only, so its groups may be trained with --no-eval (the CPU seeds were)
-        todo = ("not tested" if note else "not run (its own claim reads training only)" if set(conds) <= TRAIN_ONLY
-                else "not yet evaluated")
+        if earlier:
+            todo = "not tested"
+        elif set(conds) <= TRAIN_ONLY:
+            todo = "not run (its own claim reads training only)"
+        else:
+            todo = "not yet evaluated"
         lines.append(f"| {t} | {', '.join(conds)}{note} | {devices} | {mine[0]['agents']} | {eps} | "
                      f"{sum(x['wall_s'] for x in mine):.0f} | {todo} |")
     for name, v in r.get("variants", {}).items():  # tests with a changed planner: evaluation time only
@@ -594,7 +599,7 @@ def write(runs, out_path, notes_path, earlier=None):
     for t, r in runs.items():
         lines += _compute_rows(t, r)
     for t, r in (earlier or {}).items():
-        lines += _compute_rows(t, r, " (earlier sample, not in the claims)")
+        lines += _compute_rows(t, r, earlier=True)
     total = machine_time({**runs, **{f"earlier {t}": r for t, r in (earlier or {}).items()}})
     gpu = sum(v for p, v in total.items() if p != "cpu")
     lines += ["", f"Total: {gpu:.0f} s of GPU time" + (f" and {total['cpu']:.0f} s of CPU time" if "cpu" in total
