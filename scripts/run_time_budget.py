@@ -141,7 +141,8 @@ def main(argv=None):
     md += [f"| **whole run** | **{total:.0f}** ({total / 60:.1f} min) | | | **{floor:.0f}** ({floor / 60:.1f} min) |", "",
            f"Target: {a.target_min:g} min = {a.target_min * 60:.0f} s. The floor leaves "
            f"{a.target_min * 60 - floor:.0f} s for every overhead of the parts above together "
-           f"(measured: {total - floor:.0f} s)."]
+           f"(measured: {total - floor:.0f} s). The benchmarks may come from other hosts of the same card type than the "
+           "run (hosts of one kind differ in their CPUs), so the floor is an estimate."]
     write_results(a.out, rec, md)
 
 
