@@ -18,9 +18,9 @@ declare -A FLAGS=(
   [graphs]="$G"
   [graphs_lock]="$G --xla_gpu_require_exclusive_lock=true"
   [graphs_unroll]="$G --xla_gpu_command_buffer_unroll_loops=true"
+  [graphs_bf16x6]="$G"
 )
-declare -A PREC=([graphs_bf16x6]=BF16_BF16_F32_X6)
-FLAGS[graphs_bf16x6]="$G"
+declare -A PREC=([graphs_bf16x6]=BF16_BF16_F32_X6)  # the others: highest
 ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6)
 [ $# -ge 1 ] && ORDER=("$@")
 for l in "${ORDER[@]}"; do

@@ -1,6 +1,6 @@
 """Where a whole paper-preset run's wall time goes, part by part, against what each part costs at best (issue 5).
 
-Reads a finished run (its groups' ``metrics.jsonl[.gz]``, ``invocations.jsonl`` and ``eval.json``) and the
+Reads a finished one-group run (its group's ``metrics.jsonl[.gz]``, ``invocations.jsonl`` and ``eval.json``) and the
 benchmark records of the same card type, and writes one table: each part of the run as measured, its cost per
 unit (per control step, per train step), and a *floor* per unit from a benchmark that removes that part's known
 overheads:
@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import gzip
 import json
 import os
 import statistics
@@ -36,50 +35,43 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from _results import write_results  # noqa: E402
 
 
-def _read_jsonl(path):
-    op = gzip.open if path.endswith(".gz") else open
-    with op(path, "rt") as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
 def run_parts(run: str) -> dict:
-    """The run's measured parts (seconds), summed over its groups, and the units they are counted in."""
+    """The measured parts (seconds) of a one-group run, and the units they are counted in."""
+    from lira_jax.train import read_jsonl
+
     groups = sorted({os.path.dirname(p) for p in glob.glob(os.path.join(run, "**", "invocations.jsonl"),
                                                               recursive=True)})
     if not groups:
         raise SystemExit(f"{run}: no group with an invocations.jsonl (expected a sweep run directory)")
-    out = dict(groups=[], collect_s=0.0, policy_s=0.0, physics_s=0.0, learn_s=0.0, invocations_s=0.0,
-               eval_s=0.0, control_steps=0, train_steps=0, startup_s=0.0, agents=0, device=None)
-    for g in groups:
-        metrics = glob.glob(os.path.join(g, "metrics.jsonl*"))
-        ev = os.path.join(g, "eval.json")
-        if not metrics or not os.path.exists(ev):
-            raise SystemExit(f"{g}: needs metrics.jsonl[.gz] and eval.json (a run trained and evaluated to the end)")
-        eps = {}
-        for r in _read_jsonl(metrics[0]):
-            eps.setdefault(r["episode"], r)  # every agent's row carries the group's wall times
-        timing = json.load(open(ev))["timing"]
-        walls = [eps[e]["wall_collect_s"] + eps[e]["wall_learn_s"] for e in sorted(eps)]
-        steps_per_episode = json.load(open(ev))["episode_length"]
-        out["groups"].append(os.path.relpath(g, run))
-        out["collect_s"] += sum(r["wall_collect_s"] for r in eps.values())
-        out["policy_s"] += sum(r["wall_policy_s"] for r in eps.values())
-        out["physics_s"] += sum(r["wall_env_s"] for r in eps.values())
-        out["learn_s"] += sum(r["wall_learn_s"] for r in eps.values())
-        out["invocations_s"] += sum(i["wall_s"] for i in _read_jsonl(os.path.join(g, "invocations.jsonl")))
-        out["eval_s"] += timing["eval_wall_s"]
-        out["control_steps"] += steps_per_episode * len(eps)
-        out["train_steps"] += int(sum(r["train_steps"] for r in eps.values()))
-        out["startup_s"] += walls[0] - statistics.median(walls[1:6])
-        out["agents"] += timing["agents"]
-        out["device"] = timing["device"]
-        out["episodes"] = len(eps)
-    return out
+    if len(groups) != 1:
+        raise SystemExit(f"{run}: {len(groups)} groups; the floors are per program, give a one-group run")
+    g = groups[0]
+    rows = read_jsonl(os.path.join(g, "metrics.jsonl"))  # or metrics.jsonl.gz
+    ev_path = os.path.join(g, "eval.json")
+    if not rows or not os.path.exists(ev_path):
+        raise SystemExit(f"{g}: needs metrics.jsonl[.gz] and eval.json (a run trained and evaluated to the end)")
+    eps = {}
+    for r in rows:
+        eps.setdefault(r["episode"], r)  # every agent's row carries the group's wall times
+    eps = [eps[e] for e in sorted(eps)]
+    with open(ev_path) as f:
+        ev = json.load(f)
+    timing = ev["timing"]
+    walls = [r["wall_collect_s"] + r["wall_learn_s"] for r in eps]
+    total = lambda k: sum(r[k] for r in eps)  # noqa: E731
+    return dict(group=os.path.relpath(g, run), collect_s=total("wall_collect_s"), policy_s=total("wall_policy_s"),
+                physics_s=total("wall_env_s"), learn_s=total("wall_learn_s"),
+                invocations_s=sum(i["wall_s"] for i in read_jsonl(os.path.join(g, "invocations.jsonl"))),
+                eval_s=timing["eval_wall_s"], control_steps=ev["episode_length"] * len(eps),
+                train_steps=int(total("train_steps")), startup_s=walls[0] - statistics.median(walls[1:6]),
+                agents=timing["agents"], device=timing["device"], episodes=len(eps))
 
 
 def floors(agents: int, profile: str, physics: str, train_step: str, device: str) -> dict:
     """Per-unit floors (ms) from the benchmark records, each for ``agents`` agents on ``device``'s card type."""
-    prof = [r for r in _read_jsonl(profile) if r.get("label") == "default" and r["agents"] == agents
+    from lira_jax.train import read_jsonl
+
+    prof = [r for r in read_jsonl(profile) if r.get("label") == "default" and r["agents"] == agents
             and r["device_kind"] == device]
     if not prof:
         raise SystemExit(f"{profile}: no 'default' record of {agents} agents on {device}")
@@ -107,8 +99,6 @@ def main(argv=None):
     ap.add_argument("--out", default="results/run_time_budget_tail3.json")
     a = ap.parse_args(argv)
     m = run_parts(a.run)
-    if len(m["groups"]) != 1:
-        raise SystemExit(f"{a.run}: {len(m['groups'])} groups; the floors are per program, give a one-group run")
     f = floors(m["agents"], a.profile, a.physics, a.train_step, m["device"])
     cs, ts = m["control_steps"], m["train_steps"]
     other_collect = m["collect_s"] - m["policy_s"] - m["physics_s"]
