@@ -488,7 +488,8 @@ def cpu_model() -> str:
 
 def machine_info() -> dict:
     """What a wall time depends on besides the card: the host (name, CPU model, CPU count) and the software
-    (python, jax, jaxlib, mujoco). Recorded with every sweep invocation (``invocations.jsonl``), so that timings
+    (python, jax, jaxlib, mujoco, and XLA_FLAGS when set: XLA's runtime options change how fast the same programs
+    run). Recorded with every sweep invocation (``invocations.jsonl``), so that timings
     of runs on different hosts of the same card can be told apart. Never raises (it is written while a run stops):
     what cannot be read is left out. A fresh dict each call."""
     try:
@@ -515,6 +516,8 @@ def _machine_info() -> dict:
         info["mujoco"] = mujoco.__version__
     except ImportError:
         pass
+    if os.environ.get("XLA_FLAGS"):
+        info["xla_flags"] = os.environ["XLA_FLAGS"]
     return info
 
 

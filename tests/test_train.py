@@ -347,6 +347,21 @@ def test_time_limit_checkpoints_and_resumes(reference_run, tmp_path):
                and r["machine"]["host"] and r["machine"]["cpu"] for r in inv)
 
 
+def test_machine_info_names_the_xla_runtime_options(monkeypatch):
+    """XLA_FLAGS (e.g. CUDA-graph options) changes a wall time, not a result: the record of a run names them."""
+    from lira_jax import train
+
+    for flags in ("--xla_gpu_graph_min_graph_size=1", None):
+        train._machine_info.cache_clear()
+        if flags is None:
+            monkeypatch.delenv("XLA_FLAGS", raising=False)
+        else:
+            monkeypatch.setenv("XLA_FLAGS", flags)
+        info = train.machine_info()
+        assert info.get("xla_flags") == flags and info["jax"]
+    train._machine_info.cache_clear()
+
+
 def test_eval_reserve_defers_the_evaluation_to_resume(reference_run, tmp_path):
     """With too little time left for --eval-reserve the finished run stops (exit 3) before evaluating;
     --resume then evaluates without training again, and the results equal the uninterrupted run's."""
