@@ -7,12 +7,19 @@
 # and keeps `graphs` if its episode (collection + learning scaled to the run's mean buffer of 50,000 rows) is at
 # least 3 % faster. The choice is written to $RUN/xla_flags, so every later call resumes the run under the same
 # options. Then scripts/gpu_paper_session.sh runs with what is left of CMD_LIMIT (default 560 s).
+# CHOOSE=graphs or CHOOSE=default skips the timing and takes that variant (when device time is short).
 # The options change how the same compiled programs are launched, not what they compute.
 set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
 mkdir -p "$RUN"
 G="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+case "${CHOOSE:-time}" in
+  time) ;;
+  graphs) [ -f "$RUN/xla_flags" ] || echo "$G" > "$RUN/xla_flags" ;;
+  default) [ -f "$RUN/xla_flags" ] || : > "$RUN/xla_flags" ;;
+  *) echo "CHOOSE=${CHOOSE}: allowed: time, graphs, default" >&2; exit 2 ;;
+esac
 if [ ! -f "$RUN/xla_flags" ]; then
   FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} bash scripts/gpu_xla_flags_check.sh default graphs
   python3 - /tmp/xla_flags_out "${FILL:-20000}" "$G" "$RUN/xla_flags" <<'PY'
