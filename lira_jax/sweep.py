@@ -104,6 +104,12 @@ def parse_args(argv=None):
                    help="minibatch steps per iteration of the replay's compiled loop (lax.scan unroll, default 1): "
                         "the same steps in the same order, a larger program, equal up to float32 rounding (not "
                         "bitwise); recorded in the checkpoint fingerprint")
+    p.add_argument("--host-slices", type=int, default=1,
+                   help="native-MuJoCo driver: cut each group's agents into N equal slices whose control steps "
+                        "alternate, so that one slice's physics runs on the host while the device plans the "
+                        "next slice's actions (default 1; N must divide --seeds); the same computations, "
+                        "recorded in the checkpoint fingerprint (a GPU may round batches of another size "
+                        "differently)")
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
     p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
@@ -177,7 +183,8 @@ def validate(args) -> None:
     args.eval_planner = parse_eval_planner(args.eval_planner, PRESETS[args.preset])
     if args.eval_planner and args.no_eval:
         raise UsageError("--eval-planner with --no-eval: --eval-planner changes the test, which --no-eval skips")
-    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads", "replay_unroll"):
+    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads", "replay_unroll",
+                 "host_slices"):
         v = getattr(args, name)
         if v is not None and v < 1:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
@@ -212,6 +219,17 @@ def validate(args) -> None:
         raise UsageError(f"--backend {args.backend!r}: allowed {', '.join(BACKENDS)}")
     if args.eval_backend not in BACKENDS:
         raise UsageError(f"--eval-backend {args.eval_backend!r}: allowed {', '.join(BACKENDS)}")
+    if args.host_slices > 1:
+        if args.backend == "mjx":
+            raise UsageError(f"--host-slices {args.host_slices} needs the native-MuJoCo driver (--backend mujoco or "
+                             "auto); --backend mjx collects each episode in one program")
+        seeds = args.seeds if args.seeds is not None else PRESETS[args.preset].seeds
+        if seeds % args.host_slices:
+            raise UsageError(f"--host-slices {args.host_slices} must divide --seeds {seeds} (each group's agents, "
+                             "seeds × its conditions, are cut into equal slices)")
+        if args.devices != "all" and int(args.devices) > 1:
+            raise UsageError(f"--host-slices {args.host_slices} with --devices {args.devices}: slices run on one "
+                             "device; use --host-slices 1 to spread agents over several")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise UsageError(f"--out {args.out!r} exists and is not a directory")
     parent = os.path.dirname(os.path.abspath(args.out))
@@ -361,7 +379,8 @@ def resolve(args) -> dict:
             "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
             "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
             "threads": args.threads, "host_wait": args.host_wait, "eval_reserve": args.eval_reserve, "rollout": args.rollout,
-            "replay_unroll": args.replay_unroll, "lira_overrides": args.overrides,
+            "replay_unroll": args.replay_unroll, "host_slices": args.host_slices,
+            "lira_overrides": args.overrides,
             "eval_planner": args.eval_planner}
 
 
@@ -488,7 +507,8 @@ def group_setups(resolved: dict, tasks=None):
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
                              collect=collect, checkpoint_every=s.checkpoint_every,
                              host_wait=resolved.get("host_wait", "block"),
-                             replay_unroll=resolved.get("replay_unroll", 1))
+                             replay_unroll=resolved.get("replay_unroll", 1),
+                             host_slices=resolved.get("host_slices", 1))
     for task in (resolved["tasks"] if tasks is None else tasks):
         def make_env(backend):
             threads = resolved.get("threads")
@@ -517,6 +537,9 @@ def group_setups(resolved: dict, tasks=None):
                 raise DeviceError(f"--devices {want}: only {len(local)} local devices are visible "
                                   f"({', '.join(d.device_kind for d in local)})")
             mesh = train.agent_mesh(len(labels), local[:want]) if want > 1 else None
+            if mesh is not None and tcfg.host_slices > 1:
+                raise DeviceError(f"--host-slices {tcfg.host_slices}: slices run on one device, and {want} are "
+                                  "visible; pass --devices 1 (or --host-slices 1 to spread the agents over them)")
             trainer = train.make_trainer(agent, env, tcfg, mesh=mesh)
             # the episode count (and with it the buffer size of the smaller presets) and the checkpoint
             # interval may change on --resume: a run can be extended. A checkpoint from before a field existed

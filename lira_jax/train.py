@@ -70,10 +70,15 @@ class TrainConfig:
     # starts sooner); "auto": spin on accelerators, block on a CPU (where a spinning thread would take a core
     # from XLA's own). Results never depend on it.
     host_wait: str = "block"
+    # host driver: cut the group's agents into this many equal slices whose control steps alternate, so that
+    # the host steps one slice's physics while the device plans the next slice's actions (rollout_host).
+    # Every agent computes the same things; the device runs the policy at the slice's batch size, which may
+    # round differently on a GPU (bitwise equal on a CPU, tested), so it is part of the checkpoint fingerprint
+    host_slices: int = 1
 
     def __post_init__(self):
         for f in ("episodes", "episode_length", "buffer_capacity", "batch_size", "replay_chunk",
-                  "replay_unroll", "checkpoint_every"):
+                  "replay_unroll", "checkpoint_every", "host_slices"):
             v = getattr(self, f)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"TrainConfig.{f}: got {v!r}; allowed: an integer >= 1")
@@ -158,43 +163,83 @@ def _check_keys(keys, batch_shape):
 
 def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
                  disturbances: Optional[np.ndarray] = None, progress: Optional[Callable] = None,
-                 mesh=None, wait: str = "block") -> tuple:
+                 mesh=None, wait: str = "block", slices: int = 1) -> tuple:
     """Native-MuJoCo driver: ``step_fn(carry, obs, keys, t) -> (carry, action, d)`` is jitted; the env runs
     on the host. ``keys`` (shape ``batch_shape``): one key per episode, for its initial state and its
     policy. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances). ``wait``: see
-    :attr:`TrainConfig.host_wait`."""
+    :attr:`TrainConfig.host_wait`.
+
+    ``slices`` > 1 (see :attr:`TrainConfig.host_slices`): the first axis of ``batch_shape`` (the agents; every
+    leaf of ``carry`` has it first) is cut into that many equal slices, each with its own ``step_fn`` calls and
+    its own physics, taken in turn: while the host steps slice j's physics, the device computes the actions of
+    the slices after it (dispatched earlier, asynchronously). Every episode's computation is the same (its
+    randomness depends on its own key only); the returned carry is the slices' carries concatenated."""
     if wait not in HOST_WAITS:
         raise ValueError(f"rollout_host: wait={wait!r}; allowed: {HOST_WAITS}")
+    if not (isinstance(slices, int) and not isinstance(slices, bool) and slices >= 1):
+        raise ValueError(f"rollout_host: slices={slices!r}; allowed: an integer >= 1")
+    if batch_shape[0] % slices:
+        raise ValueError(f"rollout_host: slices={slices} does not divide the {batch_shape[0]} agents")
+    if slices > 1 and mesh is not None:
+        raise ValueError("rollout_host: slices > 1 with a device mesh is not supported (use slices=1)")
     spin = wait == "spin" or (wait == "auto" and jax.default_backend() != "cpu")
     b = int(np.prod(batch_shape))
     _check_keys(keys, batch_shape)
-    env_state = env.reset_batch(_fold_in(keys, 0).reshape(b), b)
+    per, rows = batch_shape[0] // slices, b // slices  # agents and episodes per slice
+    slice_shape = (per,) + tuple(batch_shape[1:])
+    reset_keys = _fold_in(keys, 0).reshape(b)
+    # each slice's worms are reset from their own keys: the same initial states as one reset of the batch
+    env_states = [env.reset_batch(reset_keys[j * rows:(j + 1) * rows], rows) for j in range(slices)]
     obs = np.zeros((steps + 1, b, env.obs_size), np.float32)
     act = np.zeros((steps, b, env.action_size), np.float32)
     dist = np.zeros((steps, b, env.disturbance_size), np.float32)
     rew = np.zeros((steps, b), np.float32)
-    obs[0] = env_state.obs
+    for j, es in enumerate(env_states):
+        obs[0, j * rows:(j + 1) * rows] = es.obs
     policy_keys = shard_agents(_fold_in(keys, 1), mesh)  # unchanged without a mesh
+    if slices == 1:
+        carries, slice_keys = [carry], [policy_keys]
+    else:
+        carries = [jax.tree.map(lambda x, j=j: x[j * per:(j + 1) * per], carry) for j in range(slices)]
+        slice_keys = [policy_keys[j * per:(j + 1) * per] for j in range(slices)]
+    pending = [None] * slices
     policy_s = env_s = 0.0
-    for t in range(steps):
-        t0 = time.perf_counter()
-        o = obs[t].reshape(tuple(batch_shape) + (env.obs_size,))
+
+    def dispatch(j, t):  # asynchronous: returns once the device has the work
+        o = obs[t, j * rows:(j + 1) * rows].reshape(slice_shape + (env.obs_size,))
         o = shard_agents(o, mesh) if mesh is not None else jnp.asarray(o)
-        carry, a, d = step_fn(carry, o, policy_keys, t)
-        if spin:
-            while not a.is_ready():  # one program computes a and d: both are ready together
-                time.sleep(0)  # lets other Python threads (a checkpoint write) take the GIL
-        a, d = jax.device_get((a, d))  # one synchronisation for both
-        a = a.reshape(b, -1)
-        d = d.reshape(b, -1) if disturbances is None else disturbances[:, t]
-        t1 = time.perf_counter()
-        env_state = env.step_batch(env_state, a, d)
-        env_s += time.perf_counter() - t1
-        policy_s += t1 - t0
-        act[t], dist[t], rew[t] = a, d, env_state.reward
-        obs[t + 1] = env_state.obs
+        carries[j], a, d = step_fn(carries[j], o, slice_keys[j], t)
+        pending[j] = (a, d)
+
+    t0 = time.perf_counter()
+    for j in range(slices):
+        dispatch(j, 0)
+    policy_s += time.perf_counter() - t0
+    for t in range(steps):
+        for j in range(slices):
+            lo, hi = j * rows, (j + 1) * rows
+            t0 = time.perf_counter()
+            a, d = pending[j]
+            if spin:
+                while not a.is_ready():  # one program computes a and d: both are ready together
+                    time.sleep(0)  # lets other Python threads (a checkpoint write) take the GIL
+            a, d = jax.device_get((a, d))  # one synchronisation for both
+            a = a.reshape(rows, -1)
+            d = d.reshape(rows, -1) if disturbances is None else disturbances[lo:hi, t]
+            t1 = time.perf_counter()
+            env_states[j] = env.step_batch(env_states[j], a, d)
+            t2 = time.perf_counter()
+            env_s += t2 - t1
+            policy_s += t1 - t0
+            act[t, lo:hi], dist[t, lo:hi], rew[t, lo:hi] = a, d, env_states[j].reward
+            obs[t + 1, lo:hi] = env_states[j].obs
+            if t + 1 < steps:
+                t3 = time.perf_counter()
+                dispatch(j, t + 1)
+                policy_s += time.perf_counter() - t3
         if progress is not None:
             progress(t)
+    carry = carries[0] if slices == 1 else jax.tree.map(lambda *x: jnp.concatenate(x), *carries)
     return carry, Rollout(obs, act, np.clip(dist, -1.0, 1.0), rew, policy_s, env_s)
 
 
@@ -259,6 +304,10 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
     then runs SPMD (each device holds whole agents, so no communication is needed). ``None``: one device.
     """
     want = "mujoco" if config.collect == "host" else "mjx"
+    if config.host_slices > 1 and (config.collect != "host" or mesh is not None):
+        raise ValueError(f"make_trainer: host_slices={config.host_slices} needs collect='host' on one device "
+                         f"(got collect={config.collect!r}, mesh={'yes' if mesh is not None else 'none'}); "
+                         "use host_slices=1")
     if env.backend != want:
         raise ValueError(f"make_trainer: collect={config.collect!r} needs an env with backend={want!r}, "
                          f"got {env.backend!r}")
@@ -302,7 +351,7 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
             planner = shard_agents(_planner_init(agent, (a,)), mesh)
             carry, ro = rollout_host(env, step_host, (params, hyper, planner), keys, (a,),
                                      config.episode_length, progress=progress, mesh=mesh,
-                                     wait=config.host_wait)
+                                     wait=config.host_wait, slices=config.host_slices)
             return carry[2], ro
     else:
         @jax.jit

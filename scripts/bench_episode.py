@@ -8,7 +8,7 @@ For each agent count and collection driver:
 - agent-episodes per second at that buffer size = agents / (collect + learn).
 
     python scripts/bench_episode.py [--agents 1 36] [--collect host jit] [--steps 500] [--fill 10000]
-                                    [--out results/bench_episode_<platform>.json]
+                                    [--wait block spin] [--slices 1 2] [--out results/bench_episode_<platform>.json]
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ from lira_jax.sweep import MATMUL_PRECISIONS  # noqa: E402
 
 
 def setup(agents: int, collect: str, steps: int, capacity: int, candidates: int, task: str, threads=None,
-          rollout: str = "xla", wait: str = "block"):
+          rollout: str = "xla", wait: str = "block", slices: int = 1):
     """``(trainer, state)``: the sweep's trainer for ``agents`` agents of the paper configuration (conditions
     nominal, full, proposal in turn) with buffers of ``capacity`` rows, initialised."""
     import jax
@@ -40,7 +40,8 @@ def setup(agents: int, collect: str, steps: int, capacity: int, candidates: int,
     # the sweep's planner (unrolled loops); the results/bench_episode_gpu*.md of 2026-12-13/14 used XLA loops
     ag = agent_lib.make(cfgs[0], mpc.AccelMPPIConfig(num_candidates=candidates, unroll=True), rollout=rollout)
     tr = train.make_trainer(ag, env, train.TrainConfig(episodes=1, episode_length=steps, buffer_capacity=capacity,
-                                                        collect=collect, replay_chunk=64, host_wait=wait))
+                                                        collect=collect, replay_chunk=64, host_wait=wait,
+                                                        host_slices=slices))
     return tr, tr.init(jax.random.split(jax.random.key(0), agents), lira.stack_hypers([c.hyper() for c in cfgs]))
 
 
@@ -53,11 +54,12 @@ def fill_buffers(st, ro, rows: int):
 
 
 def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, task: str, threads=None,
-          rollout: str = "xla", wait: str = "block"):
+          rollout: str = "xla", wait: str = "block", slices: int = 1):
     import jax
     import numpy as np
 
-    tr, st = setup(agents, collect, steps, max(fill, steps) + steps, candidates, task, threads, rollout, wait)
+    tr, st = setup(agents, collect, steps, max(fill, steps) + steps, candidates, task, threads, rollout, wait,
+                   slices)
     t0 = time.perf_counter()
     st, _ = tr.collect(st, jax.random.split(jax.random.key(1), agents))
     warm_collect = time.perf_counter() - t0
@@ -105,6 +107,9 @@ def main():
     ap.add_argument("--rollout", default="xla", choices=ROLLOUTS)
     ap.add_argument("--wait", nargs="+", default=["block"], choices=["block", "spin"],
                     help="host driver: how the loop waits for each action (TrainConfig.host_wait); several compare")
+    ap.add_argument("--slices", type=int, nargs="+", default=[1],
+                    help="host driver: agent slices whose control steps alternate (TrainConfig.host_slices); several "
+                         "compare; a count that does not divide the agents is skipped")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     import jax
@@ -114,15 +119,19 @@ def main():
     rows = []
     for collect in args.collect:
         for wait in (args.wait if collect == "host" else ["block"]):
-            for a in args.agents:
-                r = bench(a, collect, args.steps, args.fill, args.candidates, args.task, args.threads,
-                          args.rollout, wait)
-                r["wait"] = wait
-                print(json.dumps(r), flush=True)
-                rows.append(r)
+            for n in (args.slices if collect == "host" else [1]):
+                for a in args.agents:
+                    if a % n:
+                        print(f"skipped: {n} slices of {a} agents", flush=True)
+                        continue
+                    r = bench(a, collect, args.steps, args.fill, args.candidates, args.task, args.threads,
+                              args.rollout, wait, n)
+                    r["wait"], r["slices"] = wait, n
+                    print(json.dumps(r), flush=True)
+                    rows.append(r)
     for r in rows:
-        base = next((b for b in rows if (b["collect"], b["wait"]) == (r["collect"], r["wait"]) and b["agents"] == 1),
-                    None)
+        base = next((b for b in rows if (b["collect"], b["wait"], b["slices"]) == (r["collect"], r["wait"], r["slices"])
+                     and b["agents"] == 1), None)
         if base:
             r["speedup_vs_1_agent"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
     out = args.out or f"results/bench_episode_{dev.platform}.json"
@@ -132,11 +141,11 @@ def main():
           f"rollout {args.rollout})", "",
           f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
           f"over {args.fill} rows per agent in minibatches of 32.", "",
-          "| driver | wait | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "
+          "| driver | wait | slices | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "
           "agent-episodes/s | speed-up vs 1 |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['collect']} | {r['wait']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
+        md.append(f"| {r['collect']} | {r['wait']} | {r['slices']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
                   f"{r['control_steps_per_s']:.0f} | "
                   f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
                   + (f"{r['speedup_vs_1_agent']:.1f} |" if "speedup_vs_1_agent" in r else "– (no 1-agent row) |"))

@@ -1,42 +1,53 @@
 #!/usr/bin/env bash
-# The whole Tail3 paper run (issue 5) with the faster of XLA's default runtime options and CUDA graphs, each call
+# The whole Tail3 paper run (issue 5) with the fastest of XLA's default runtime options, CUDA graphs and two
+# alternating agent slices in the host driver (--host-slices 2), each call
 # the same command (chain them within the machine's warm window until "sweep exit code 0"):
 #   RUN=/tmp/runs/paper bash scripts/gpu_graphs_session.sh
-# The first call on a machine (no $RUN/xla_flags yet) times one 36-agent training episode under `default` and
-# `graphs` (scripts/gpu_xla_flags_check.sh, FILL rows per agent, default 20,000; its $OUT/xla_flags.tgz comes back)
-# and keeps `graphs` if its episode (collection + learning scaled to the run's mean buffer of 50,000 rows) is at
-# least 3 % faster. The choice is written to $RUN/xla_flags, so every later call resumes the run under the same
-# options. Then scripts/gpu_paper_session.sh runs with what is left of CMD_LIMIT (default 560 s).
-# CHOOSE=graphs or CHOOSE=default skips the timing and takes that variant (when device time is short).
+# The first call on a machine (no $RUN/xla_flags yet) times one 36-agent training episode under each of VARIANTS
+# (default: `default graphs graphs_slices2`; scripts/gpu_xla_flags_check.sh, FILL rows per agent, default 20,000;
+# its $OUT/xla_flags.tgz comes back) and keeps the fastest episode (collection + learning scaled to the run's mean
+# buffer of 50,000 rows) if it is at least 3 % faster than `default`. The choice is written to $RUN/xla_flags and
+# $RUN/host_slices, so every later call resumes the run under the same options. Then scripts/gpu_paper_session.sh
+# runs with what is left of CMD_LIMIT (default 560 s).
+# CHOOSE=<variant> skips the timing and takes that variant (when device time is short).
 # The options change how the same compiled programs are launched, not what they compute.
 set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
 mkdir -p "$RUN"
 G="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
-case "${CHOOSE:-time}" in
-  time) ;;
-  graphs) [ -f "$RUN/xla_flags" ] || echo "$G" > "$RUN/xla_flags" ;;
-  default) [ -f "$RUN/xla_flags" ] || : > "$RUN/xla_flags" ;;
-  *) echo "CHOOSE=${CHOOSE}: allowed: time, graphs, default" >&2; exit 2 ;;
-esac
+declare -A VF=([default]="" [graphs]="$G" [slices2]="" [graphs_slices2]="$G")
+declare -A VS=([default]=1 [graphs]=1 [slices2]=2 [graphs_slices2]=2)
+C=${CHOOSE:-time}
+if [ "$C" != time ]; then
+  [ -n "${VS[$C]+x}" ] || { echo "CHOOSE=$C: allowed: time ${!VS[*]}" >&2; exit 2; }
+  [ -f "$RUN/xla_flags" ] || { printf '%s' "${VF[$C]}" > "$RUN/xla_flags"; echo "${VS[$C]}" > "$RUN/host_slices"; }
+fi
 if [ ! -f "$RUN/xla_flags" ]; then
-  FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} bash scripts/gpu_xla_flags_check.sh default graphs
-  python3 - /tmp/xla_flags_out "${FILL:-20000}" "$G" "$RUN/xla_flags" <<'PY'
+  V=(${VARIANTS:-default graphs graphs_slices2})
+  FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} bash scripts/gpu_xla_flags_check.sh "${V[@]}"
+  BEST=$(python3 - /tmp/xla_flags_out "${FILL:-20000}" "${V[@]}" <<'PY'
 import json, os, sys
-o, fill, graphs, dest = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+o, fill, labels = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 def episode(label):  # seconds of one episode at the run's mean buffer (learning is linear in the rows)
     try:
         r = json.load(open(os.path.join(o, f"be_{label}.json")))["rows"][0]
     except (OSError, KeyError, IndexError, ValueError):
         return None
     return r["collect_s"] + r["learn_s"] * 50_000 / fill
-d, g = episode("default"), episode("graphs")
-keep = d is not None and g is not None and g < 0.97 * d
-print(f"episode at 50k rows: default {d} s, graphs {g} s -> {'graphs' if keep else 'default'}")
-open(dest, "w").write(graphs if keep else "")
+t = {l: episode(l) for l in labels}
+ok = {l: v for l, v in t.items() if v is not None}
+best = min(ok, key=ok.get) if ok else "default"
+if "default" in ok and ok[best] >= 0.97 * ok["default"]:
+    best = "default"
+print(f"episode at 50k rows: {t} -> {best}", file=sys.stderr)
+print(best)
 PY
+)
+  [ -n "${VS[$BEST]+x}" ] || BEST=default
+  printf '%s' "${VF[$BEST]}" > "$RUN/xla_flags"; echo "${VS[$BEST]}" > "$RUN/host_slices"
 fi
 XLA_FLAGS=$(cat "$RUN/xla_flags"); export XLA_FLAGS
-echo "XLA_FLAGS='$XLA_FLAGS'"
-CMD_LIMIT=$(( ${CMD_LIMIT:-560} - ($(date +%s) - T0) )) bash scripts/gpu_paper_session.sh "$@"
+S=$(cat "$RUN/host_slices" 2>/dev/null || echo 1)
+echo "XLA_FLAGS='$XLA_FLAGS' host slices $S"
+CMD_LIMIT=$(( ${CMD_LIMIT:-560} - ($(date +%s) - T0) )) bash scripts/gpu_paper_session.sh --host-slices "$S" "$@"

@@ -4,8 +4,10 @@
 # scripts/bench_episode.py with the sweep's Tail3 paper trainer, 36 agents, host collection, 500 control steps,
 # learning timed over one epoch of --fill rows per agent (default 50,000: the mean buffer of a 200-episode run).
 # The variants change how the same program is launched (CUDA graphs for loops and conditionals, graphs of any
-# size, one executable at a time on the card), never what it computes; the last ones add a float32-accurate dot
-# algorithm on tensor cores (`--matmul-precision`, which rounds differently).
+# size, one executable at a time on the card), never what it computes; graphs_bf16x6 adds a float32-accurate dot
+# algorithm on tensor cores (`--matmul-precision`, which rounds differently); slices2 and graphs_slices2 run the
+# host driver with two agent slices whose control steps alternate (`--host-slices 2`: one slice's physics on the
+# host while the card plans the other's actions).
 #   bash scripts/gpu_xla_flags_check.sh [LABEL ...]   (default: every variant below, in this order)
 # Results: $OUT/xla_flags.tgz (be_<label>.{json,md,log}, summary.md); `python scripts/unpack_results.py` is not
 # needed: `tar xzf xla_flags.tgz -C results/xla_flags_gpu`. FILL=rows, STEPS=control steps, TIMEOUT=s per variant.
@@ -19,9 +21,12 @@ declare -A FLAGS=(
   [graphs_lock]="$G --xla_gpu_require_exclusive_lock=true"
   [graphs_unroll]="$G --xla_gpu_command_buffer_unroll_loops=true"
   [graphs_bf16x6]="$G"
+  [slices2]=""
+  [graphs_slices2]="$G"
 )
 declare -A PREC=([graphs_bf16x6]=BF16_BF16_F32_X6)  # the others: highest
-ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6)
+declare -A SLICES=([slices2]=2 [graphs_slices2]=2)  # --host-slices (the others: 1)
+ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6 slices2 graphs_slices2)
 [ $# -ge 1 ] && ORDER=("$@")
 for l in "${ORDER[@]}"; do
   [ -n "${FLAGS[$l]+x}" ] || { echo "unknown variant '$l'; allowed: ${!FLAGS[*]}" >&2; exit 2; }
@@ -31,11 +36,13 @@ pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/xla_flags.tgz" -C "$O" .; fi; 
 for l in "${ORDER[@]}"; do
   echo "== $l: XLA_FLAGS='${FLAGS[$l]}' precision ${PREC[$l]:-highest}"
   XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect host \
-    --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" --out "$O/be_$l.json" \
+    --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" --slices "${SLICES[$l]:-1}" \
+    --out "$O/be_$l.json" \
     > "$O/be_$l.log" 2>&1
   echo "exit $?" >> "$O/be_$l.log"
   grep -v -i warn "$O/be_$l.log" | grep '^{\|exit\|Error' | tail -3
   printf '%s\n' "${FLAGS[$l]}" > "$O/be_$l.flags"
+  printf '%s\n' "${SLICES[$l]:-1}" > "$O/be_$l.slices"
   pack
 done
 python3 - "$O" "${STEPS:-500}" "${ORDER[@]}" <<'PY'
@@ -46,20 +53,20 @@ for l in order:
     f = os.path.join(o, f"be_{l}.json")
     flags = open(os.path.join(o, f"be_{l}.flags")).read().strip()
     if not os.path.exists(f):
-        rows.append(f"| {l} | `{flags or '-'}` | failed: see be_{l}.log | | | | | | |")
+        rows.append(f"| {l} | `{flags or '-'}` | | failed: see be_{l}.log | | | | | | |")
         continue
     d = json.load(open(f))
     card = d["info"]["device_kind"]
     r = d["rows"][0]
-    rows.append(f"| {l} | `{flags or '-'}` | {d['info']['matmul_precision']} | {r['first_collect_s']:.1f} | "
+    rows.append(f"| {l} | `{flags or '-'}` | {r.get('slices', 1)} | {d['info']['matmul_precision']} | {r['first_collect_s']:.1f} | "
                 f"{r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | {r['learn_s']:.2f} | "
                 f"{1e3 / r['train_steps_per_s']:.3f} |")
 md = [f"# XLA runtime options and one training episode ({card})", "",
       "`scripts/gpu_xla_flags_check.sh`: `scripts/bench_episode.py`, Tail3 paper trainer, 36 agents, host collection, "
       f"{steps} control steps; learning = one epoch over the filled buffer. Each variant its own process, one after the "
       "other on one card.", "",
-      "| variant | XLA_FLAGS | precision | first collect s (compile) | collect s | policy s | physics s | learn s | ms per train step |",
-      "|---|---|---|---|---|---|---|---|---|"] + rows
+      "| variant | XLA_FLAGS | host slices | precision | first collect s (compile) | collect s | policy s | physics s | learn s | ms per train step |",
+      "|---|---|---|---|---|---|---|---|---|---|"] + rows
 open(os.path.join(o, "summary.md"), "w").write("\n".join(md) + "\n")
 print("\n".join(md))
 PY

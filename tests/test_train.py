@@ -602,6 +602,48 @@ def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tm
     assert e.value.code == 2
 
 
+def test_host_slices_collect_and_learn_the_same_and_bad_values_are_refused(tmp_path, capsys):
+    """``--host-slices 2`` (the agents in two slices whose control steps alternate, so that one slice's physics
+    overlaps the device's planning of the other) computes exactly what one slice does on a CPU: the same episode,
+    bit for bit, and after learning from it the same agents and buffers. It is part of the fingerprint (a GPU may
+    round the half-size batch differently); values that cannot slice the group are refused before compiling."""
+    import jax
+
+    from lira_jax import sweep, train
+
+    out = {}
+    for n in (1, 2):
+        resolved = sweep.resolve(sweep.parse_args(SMOKE_ARGS + ["--out", str(tmp_path / f"s{n}"), "--seeds", "2",
+                                                                "--host-slices", str(n)]))
+        setup = next(sweep.group_setups(resolved))
+        assert setup.trainer.config.host_slices == n and len(setup.labels) == 4
+        state = setup.trainer.init(setup.init_keys, setup.hypers)
+        keys = train._fold_in(setup.run_keys, 0)
+        state, ro = setup.trainer.collect(state, keys)
+        state, metrics = setup.trainer.learn(state, keys)
+        out[n] = (setup.fingerprint, ro, [np.asarray(x) for x in jax.tree.leaves(state)], metrics)
+    assert out[1][0]["train"]["host_slices"] == 1 and out[2][0]["train"]["host_slices"] == 2
+    for x, y in zip(out[1][1][:4], out[2][1][:4]):
+        np.testing.assert_array_equal(x, y)
+    assert np.abs(out[1][1].action).max() > 0.05 and out[2][1].policy_s > 0 and out[2][1].env_s > 0
+    assert len(out[1][2]) == len(out[2][2])
+    for x, y in zip(out[1][2], out[2][2]):
+        np.testing.assert_array_equal(x, y)
+    for k in out[1][3]:
+        np.testing.assert_array_equal(out[1][3][k], out[2][3][k])
+    for bad, needle in ((["--host-slices", "0"], "--host-slices 0: must be"),
+                        (["--host-slices", "3"], "must divide --seeds 2"),
+                        (["--host-slices", "2", "--backend", "mjx"], "native-MuJoCo driver"),
+                        (["--host-slices", "2", "--devices", "2"], "slices run on one device")):
+        with pytest.raises(SystemExit) as e:
+            sweep.parse_args(SMOKE_ARGS + ["--seeds", "2"] + bad)
+        assert e.value.code == 2 and needle in capsys.readouterr().err
+    with pytest.raises(ValueError, match="slices=3 does not divide the 2 agents"):
+        train.rollout_host(None, None, None, jax.random.split(jax.random.key(0), 2), (2,), 1, slices=3)
+    with pytest.raises(ValueError, match="host_slices: got 0; allowed"):
+        train.TrainConfig(host_slices=0)
+
+
 def test_explore_diagnosis_repeats_the_runs_test_and_switches_one_thing_at_a_time(reference_run):
     """scripts/explore_diagnosis.py: with exploration off and the nominal test noise it replays the run's own test
     episodes (eval.json's nominal returns); exploration changes the executed actions and the adversary mode
