@@ -30,9 +30,10 @@ if [ ! -f "$RUN/xla_flags" ]; then
 import json, os, sys
 o, fill, labels = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 def episode(label):  # seconds of one episode at the run's mean buffer (learning is linear in the rows)
+    want = 2 if label.endswith("slices2") else 1
     try:
-        r = json.load(open(os.path.join(o, f"be_{label}.json")))["rows"][0]
-    except (OSError, KeyError, IndexError, ValueError):
+        r = next(r for r in json.load(open(os.path.join(o, f"be_{label}.json")))["rows"] if r["slices"] == want)
+    except (OSError, KeyError, StopIteration, ValueError):
         return None
     return r["collect_s"] + r["learn_s"] * 50_000 / fill
 t = {l: episode(l) for l in labels}

@@ -10,7 +10,8 @@
 # host while the card plans the other's actions).
 #   bash scripts/gpu_xla_flags_check.sh [LABEL ...]   (default: every variant below, in this order)
 # Results: $OUT/xla_flags.tgz (be_<label>.{json,md,log}, summary.md); `python scripts/unpack_results.py` is not
-# needed: `tar xzf xla_flags.tgz -C results/xla_flags_gpu`. FILL=rows, STEPS=control steps, TIMEOUT=s per variant.
+# needed: `tar xzf xla_flags.tgz -C results/xla_flags_gpu`. FILL=rows, STEPS=control steps, TIMEOUT=s per variant;
+# SLICE_LIST="1 2" times every variant with each of these --host-slices, side by side in its process.
 set -u
 . scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine, PYTHONPATH
 O=/tmp/xla_flags_out; rm -rf "$O"; mkdir -p "$O"
@@ -36,13 +37,12 @@ pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/xla_flags.tgz" -C "$O" .; fi; 
 for l in "${ORDER[@]}"; do
   echo "== $l: XLA_FLAGS='${FLAGS[$l]}' precision ${PREC[$l]:-highest}"
   XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect host \
-    --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" --slices "${SLICES[$l]:-1}" \
+    --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" --slices ${SLICE_LIST:-${SLICES[$l]:-1}} \
     --out "$O/be_$l.json" \
     > "$O/be_$l.log" 2>&1
   echo "exit $?" >> "$O/be_$l.log"
   grep -v -i warn "$O/be_$l.log" | grep '^{\|exit\|Error' | tail -3
   printf '%s\n' "${FLAGS[$l]}" > "$O/be_$l.flags"
-  printf '%s\n' "${SLICES[$l]:-1}" > "$O/be_$l.slices"
   pack
 done
 python3 - "$O" "${STEPS:-500}" "${ORDER[@]}" <<'PY'
@@ -57,10 +57,10 @@ for l in order:
         continue
     d = json.load(open(f))
     card = d["info"]["device_kind"]
-    r = d["rows"][0]
-    rows.append(f"| {l} | `{flags or '-'}` | {r.get('slices', 1)} | {d['info']['matmul_precision']} | {r['first_collect_s']:.1f} | "
-                f"{r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | {r['learn_s']:.2f} | "
-                f"{1e3 / r['train_steps_per_s']:.3f} |")
+    for r in d["rows"]:
+        rows.append(f"| {l} | `{flags or '-'}` | {r.get('slices', 1)} | {d['info']['matmul_precision']} | "
+                    f"{r['first_collect_s']:.1f} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
+                    f"{r['learn_s']:.2f} | {1e3 / r['train_steps_per_s']:.3f} |")
 md = [f"# XLA runtime options and one training episode ({card})", "",
       "`scripts/gpu_xla_flags_check.sh`: `scripts/bench_episode.py`, Tail3 paper trainer, 36 agents, host collection, "
       f"{steps} control steps; learning = one epoch over the filled buffer. Each variant its own process, one after the "
