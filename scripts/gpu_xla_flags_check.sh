@@ -1,17 +1,24 @@
 #!/usr/bin/env bash
-# Do XLA's GPU runtime options shorten a training episode (issue 5's 15-minute target)? One command, each variant
-# its own process (XLA reads XLA_FLAGS when the backend starts), one after the other on the same card:
-# scripts/bench_episode.py with the sweep's Tail3 paper trainer, 36 agents, host collection, 500 control steps,
-# learning timed over one epoch of --fill rows per agent (default 50,000: the mean buffer of a 200-episode run).
-# The variants change how the same program is launched (CUDA graphs for loops and conditionals, graphs of any
-# size, one executable at a time on the card), never what it computes; graphs_bf16x6 adds a float32-accurate dot
-# algorithm on tensor cores (`--matmul-precision`, which rounds differently); slices2 and graphs_slices2 run the
-# host driver with two agent slices whose control steps alternate (`--host-slices 2`: one slice's physics on the
-# host while the card plans the other's actions).
+# Do XLA's GPU runtime and compiler options shorten a training episode (issue 5's 15-minute target)? One command,
+# each variant its own process (XLA reads XLA_FLAGS when the backend starts), one after the other on the same card.
+#   BENCH=episode (default): scripts/bench_episode.py with the sweep's Tail3 paper trainer, 36 agents, host
+#     collection, STEPS control steps (500), learning timed over one epoch of FILL rows per agent (default 50,000:
+#     the mean buffer of a 200-episode run);
+#   BENCH=policy: scripts/bench_policy.py, the 36-agent policy step alone (median of 200 calls; less exposed to the
+#     host's drift than one episode), with the executed actions saved to compare the variants' numbers.
+# Variants: `graphs*` launch the same programs as CUDA graphs (loops and conditionals too, graphs of any size, one
+# executable at a time on the card, loops unrolled in graphs), never changing what they compute; `triton_any` lets
+# XLA emit any dot as a Triton GEMM fusion (elementwise neighbours fused into it: fewer kernels; another GEMM
+# implementation, so other rounding); graphs_bf16x6 adds a float32-accurate dot algorithm on tensor cores
+# (`--matmul-precision`, other rounding); slices2 and graphs_slices2 run the host driver with two agent slices
+# whose control steps alternate (`--host-slices 2`, episode only).
 #   bash scripts/gpu_xla_flags_check.sh [LABEL ...]   (default: every variant below, in this order)
-# Results: $OUT/xla_flags.tgz (be_<label>.{json,md,log}, summary.md); `python scripts/unpack_results.py` is not
-# needed: `tar xzf xla_flags.tgz -C results/xla_flags_gpu`. FILL=rows, STEPS=control steps, TIMEOUT=s per variant;
-# SLICE_LIST="1 2" times every variant with each of these --host-slices, side by side in its process.
+# REPEAT=N runs the whole order N times (A B A B ...), so that a drifting host shows as a spread, not a winner.
+# SLICE_LIST="1 2" (episode only) times every variant with each of these --host-slices, side by side in its process.
+# TIMEOUT=s per process; CALLS=policy calls per process (200). Results: $OUT/xla_flags.tgz with each process's output (<name>.json/.log/.flags), the
+# manifest commands.json, and summary.{json,md} from scripts/xla_flags_report.py; unpack it with
+# `mkdir -p results/DIR && tar xzf xla_flags.tgz -C results/DIR`, then `python scripts/xla_flags_report.py --dir
+# results/DIR --out results/DIR` regenerates the table.
 set -u
 . scripts/gpu_env.sh || exit 1  # the wheels into /tmp/site once per machine, PYTHONPATH
 O=/tmp/xla_flags_out; rm -rf "$O"; mkdir -p "$O"
@@ -22,54 +29,62 @@ declare -A FLAGS=(
   [graphs_lock]="$G --xla_gpu_require_exclusive_lock=true"
   [graphs_unroll]="$G --xla_gpu_command_buffer_unroll_loops=true"
   [graphs_bf16x6]="$G"
+  [triton_any]="--xla_gpu_triton_gemm_any=true"
   [slices2]=""
   [graphs_slices2]="$G"
 )
 declare -A PREC=([graphs_bf16x6]=BF16_BF16_F32_X6)  # the others: highest
 declare -A SLICES=([slices2]=2 [graphs_slices2]=2)  # --host-slices (the others: 1)
-ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6 slices2 graphs_slices2)
+ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6 triton_any slices2 graphs_slices2)
 [ $# -ge 1 ] && ORDER=("$@")
+BENCH=${BENCH:-episode}; REPEAT=${REPEAT:-1}
+case "$BENCH" in episode|policy) ;; *) echo "BENCH=$BENCH: allowed: episode, policy" >&2; exit 2 ;; esac
+[[ "$REPEAT" =~ ^[1-9][0-9]*$ ]] || { echo "REPEAT=$REPEAT: allowed: an integer >= 1" >&2; exit 2; }
 for l in "${ORDER[@]}"; do
   [ -n "${FLAGS[$l]+x}" ] || { echo "unknown variant '$l'; allowed: ${!FLAGS[*]}" >&2; exit 2; }
+  if [ "$BENCH" = policy ] && [ -n "${SLICES[$l]+x}" ]; then
+    echo "variant '$l' (host slices) times an episode: use BENCH=episode" >&2; exit 2
+  fi
 done
 nvidia-smi -L 2>/dev/null || echo "no nvidia-smi"
-pack() { if [ -n "${OUT:-}" ]; then tar czf "$OUT/xla_flags.tgz" -C "$O" .; fi; }
-for l in "${ORDER[@]}"; do
-  echo "== $l: XLA_FLAGS='${FLAGS[$l]}' precision ${PREC[$l]:-highest}"
-  XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect host \
-    --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" --slices ${SLICE_LIST:-${SLICES[$l]:-1}} \
-    --out "$O/be_$l.json" \
-    > "$O/be_$l.log" 2>&1
-  echo "exit $?" >> "$O/be_$l.log"
-  grep -v -i warn "$O/be_$l.log" | grep '^{\|exit\|Error' | tail -3
-  printf '%s\n' "${FLAGS[$l]}" > "$O/be_$l.flags"
-  pack
-done
-python3 - "$O" "${STEPS:-500}" "${ORDER[@]}" <<'PY'
+FILES=()
+manifest() {  # commands.json for scripts/xla_flags_report.py: this command and its outputs in the order they ran
+  python3 - "$O" "$BENCH" "$*" "${FILES[@]}" <<'PY'
 import json, os, sys
-o, steps, order = sys.argv[1], sys.argv[2], sys.argv[3:]
-rows, card = [], "?"
-for l in order:
-    f = os.path.join(o, f"be_{l}.json")
-    flags = open(os.path.join(o, f"be_{l}.flags")).read().strip()
-    if not os.path.exists(f):
-        rows.append(f"| {l} | `{flags or '-'}` | | failed: see be_{l}.log | | | | | | |")
-        continue
-    d = json.load(open(f))
-    card = d["info"]["device_kind"]
-    for r in d["rows"]:
-        rows.append(f"| {l} | `{flags or '-'}` | {r.get('slices', 1)} | {d['info']['matmul_precision']} | "
-                    f"{r['first_collect_s']:.1f} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
-                    f"{r['learn_s']:.2f} | {1e3 / r['train_steps_per_s']:.3f} |")
-md = [f"# XLA runtime options and one training episode ({card})", "",
-      "`scripts/gpu_xla_flags_check.sh`: `scripts/bench_episode.py`, Tail3 paper trainer, 36 agents, host collection, "
-      f"{steps} control steps; learning = one epoch over the filled buffer. Each variant its own process, one after the "
-      "other on one card.", "",
-      "| variant | XLA_FLAGS | host slices | precision | first collect s (compile) | collect s | policy s | physics s | learn s | ms per train step |",
-      "|---|---|---|---|---|---|---|---|---|---|"] + rows
-open(os.path.join(o, "summary.md"), "w").write("\n".join(md) + "\n")
-print("\n".join(md))
+o, bench, run, files = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
+files = [f for f in files if os.path.exists(os.path.join(o, f))]
+json.dump([{"command": 1, "bench": bench, "run": run, "files": files}], open(os.path.join(o, "commands.json"), "w"),
+          indent=1)
 PY
-pack
+}
+RUNLINE="BENCH=$BENCH REPEAT=$REPEAT STEPS=${STEPS:-500} FILL=${FILL:-50000} SLICE_LIST=\"${SLICE_LIST:--}\" bash scripts/gpu_xla_flags_check.sh ${ORDER[*]}"
+pack() {
+  manifest "$RUNLINE"
+  [ -s "$O/commands.json" ] && python3 scripts/xla_flags_report.py --dir "$O" --out "$O/summary" > /dev/null 2>"$O/summary.log"
+  if [ -n "${OUT:-}" ]; then tar czf "$OUT/xla_flags.tgz" -C "$O" .; fi
+}
+for r in $(seq 1 "$REPEAT"); do
+  for l in "${ORDER[@]}"; do
+    n="be_$l"; [ "$BENCH" = policy ] && n="bp_$l"; [ "$REPEAT" -gt 1 ] && n="${n}_r$r"
+    echo "== $n: XLA_FLAGS='${FLAGS[$l]}' precision ${PREC[$l]:-highest}"
+    if [ "$BENCH" = episode ]; then
+      XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect host \
+        --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" \
+        --slices ${SLICE_LIST:-${SLICES[$l]:-1}} --out "$O/$n.json" > "$O/$n.log" 2>&1
+    else
+      save=(); [ "$r" = 1 ] && save=(--save-actions "$O/act_$l.npz")
+      XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_policy.py --agents 36 --loops unrolled \
+        --cases act --calls "${CALLS:-200}" --precision "${PREC[$l]:-highest}" "${save[@]}" --out "$O/$n.json" \
+        > "$O/$n.log" 2>&1
+    fi
+    echo "exit $?" >> "$O/$n.log"
+    rm -f "$O/$n.md"
+    grep -v -i warn "$O/$n.log" | grep '^{\|^| 36\|exit\|Error' | tail -3
+    printf '%s\n' "${FLAGS[$l]}" > "$O/$n.flags"
+    FILES+=("$n.json")
+    pack
+  done
+done
+cat "$O/summary.md" 2>/dev/null || cat "$O/summary.log"
 ls -la "${OUT:-$O}"
 exit 0

@@ -1,10 +1,14 @@
-"""Table of the GPU checks of XLA runtime options, host slices and dot precision on one training episode.
+"""Table of the GPU checks of XLA options, host slices and dot precision (``scripts/gpu_xla_flags_check.sh``).
 
-Reads ``results/xla_flags_gpu/commands.json`` (the commands in the order they ran on one held machine, and the
-``bench_episode.py`` outputs of each, with the XLA_FLAGS of each in ``<file>.flags``) and writes
-``results/xla_flags_gpu.{json,md}``. Each row: one 36-agent Tail3 training episode after a warm-up episode;
-"episode at 50k rows" adds the learning time scaled to the mean buffer of a 200-episode run (learning is linear in
-the rows), which is what the whole run's training time is 200 times.
+Reads ``DIR/commands.json`` (the commands in the order they ran on one held machine, each with its ``bench``,
+``episode`` by default, and its outputs in the order they ran, the XLA_FLAGS of each in ``<output>.flags``) and
+writes ``OUT.{json,md}``.
+- ``episode``: outputs of ``scripts/bench_episode.py``, one 36-agent Tail3 training episode after a warm-up episode
+  per row; "episode at 50k rows" adds the learning time scaled to the mean buffer of a 200-episode run (learning is
+  linear in the rows), which is what the whole run's training time is 200 times.
+- ``policy``: outputs of ``scripts/bench_policy.py``, the 36-agent policy step's median over its calls; with the
+  executed actions of each variant (``act_<variant>.npz``), their largest difference from the first variant's.
+Every row is also given as a ratio to its command's first row (the rows of one command ran next to each other).
 
     python scripts/xla_flags_report.py [--dir results/xla_flags_gpu] [--out results/xla_flags_gpu]
 """
@@ -21,13 +25,39 @@ from _results import write_results  # noqa: E402
 
 MEAN_ROWS = 50_000  # the mean buffer of a 200-episode paper run (102,400 capacity, 500 rows per episode)
 GRAPHS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+BENCHES = ("episode", "policy")
 
 
-def rows_of(directory: str) -> tuple[list, str]:
+def _options(flags: str) -> str:
+    return "graphs" + flags[len(GRAPHS):] if flags.startswith(GRAPHS) else (flags or "default")
+
+
+def _variant(name: str) -> str:
+    """``bp_triton_any_r2.json`` -> ``triton_any`` (the label of gpu_xla_flags_check.sh)."""
+    stem = name[:-len(".json")]
+    stem = stem.split("_", 1)[1] if stem[:3] in ("be_", "bp_") else stem
+    head, _, tail = stem.rpartition("_r")
+    return head if head and tail.isdigit() else stem
+
+
+def _max_diff(directory: str, first: str, variant: str):
+    import numpy as np
+
+    a, b = (os.path.join(directory, f"act_{v}.npz") for v in (first, variant))
+    if not (os.path.exists(a) and os.path.exists(b)):
+        return None
+    with np.load(a) as x, np.load(b) as y:
+        return max(float(np.max(np.abs(x[k] - y[k]))) for k in x.files)
+
+
+def rows_of(directory: str) -> tuple[list, str, list]:
     with open(os.path.join(directory, "commands.json")) as f:
         commands = json.load(f)
     rows, cards = [], set()
     for c in commands:
+        bench = c.get("bench", "episode")
+        if bench not in BENCHES:
+            raise ValueError(f"{directory}/commands.json: command {c['command']} bench {bench!r}; allowed {BENCHES}")
         for name in c["files"]:
             with open(os.path.join(directory, name)) as f:
                 d = json.load(f)
@@ -37,15 +67,26 @@ def rows_of(directory: str) -> tuple[list, str]:
             with open(flags_file) as f:
                 flags = f.read().strip()
             cards.add(d["info"]["device_kind"])
+            base = dict(command=c["command"], bench=bench, file=name, variant=_variant(name), options=_options(flags),
+                        precision=d["info"]["matmul_precision"])
             for r in d["rows"]:
-                rows.append(dict(command=c["command"], file=name, options="graphs" if flags == GRAPHS else
-                                 (flags or "default"), precision=d["info"]["matmul_precision"],
-                                 slices=r.get("slices", 1), buffer_rows=r["buffer_rows"], collect_s=r["collect_s"],
-                                 policy_s=r["policy_s"], physics_s=r["env_s"], learn_s=r["learn_s"],
-                                 ms_per_train_step=1e3 / r["train_steps_per_s"],
-                                 episode_50k_s=r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"]))
+                if bench == "policy":
+                    if (r["agents"], r["case"]) != (36, "act"):
+                        continue
+                    rows.append(dict(base, median_ms=r["median_ms"], p99_ms=r["p99_ms"], cost=r["median_ms"]))
+                else:
+                    episode = r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"]
+                    rows.append(dict(base, slices=r.get("slices", 1), buffer_rows=r["buffer_rows"],
+                                     collect_s=r["collect_s"], policy_s=r["policy_s"], physics_s=r["env_s"],
+                                     learn_s=r["learn_s"], ms_per_train_step=1e3 / r["train_steps_per_s"],
+                                     episode_50k_s=episode, cost=episode))
     if len(cards) != 1:
         raise ValueError(f"{directory}: outputs from several cards {sorted(cards)}; one table compares one card")
+    for r in rows:
+        first = next(x for x in rows if x["command"] == r["command"])
+        r["vs_first"] = r["cost"] / first["cost"]
+        if r["bench"] == "policy":
+            r["max_action_diff"] = _max_diff(directory, first["variant"], r["variant"])
     return rows, cards.pop(), commands
 
 
@@ -55,26 +96,37 @@ def main(argv=None):
     ap.add_argument("--out", default="results/xla_flags_gpu")
     args = ap.parse_args(argv)
     rows, card, commands = rows_of(args.dir)
-    md = [f"# XLA runtime options, host slices and dot precision on one training episode ({card})", "",
-          "`python scripts/xla_flags_report.py` from `results/xla_flags_gpu/`. Each row: one 36-agent Tail3 training "
-          "episode of `scripts/bench_episode.py` (500 control steps, host collection, after a warm-up episode), "
-          "learning one epoch over the buffer; *episode at 50k rows* scales the learning to a 200-episode run's mean "
-          "buffer. The commands ran in this order on one held machine, each variant in its own process; rows of one "
-          "process (host slices 1 and 2) ran side by side. `graphs` = `" + GRAPHS + "`.", "",
-          "| command | options | precision | host slices | collect s | policy s | physics s | learn s (rows) | "
-          "ms per train step | episode at 50k rows s | vs the command's first row |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        first = next(x for x in rows if x["command"] == r["command"])
-        r["vs_first"] = r["episode_50k_s"] / first["episode_50k_s"]
-        md.append(f"| {r['command']} | {r['options']} | {r['precision']} | {r['slices']} | {r['collect_s']:.2f} | "
-                  f"{r['policy_s']:.2f} | {r['physics_s']:.2f} | {r['learn_s']:.2f} ({r['buffer_rows']}) | "
-                  f"{r['ms_per_train_step']:.3f} | {r['episode_50k_s']:.2f} | {r['vs_first']:.2f}× |")
-    base = [r["episode_50k_s"] for r in rows if (r["options"], r["precision"], r["slices"]) == ("default", "highest", 1)]
-    md += ["", f"The same default episode (XLA's default options, float32 dots, one slice) took {min(base):.2f}–"
-           f"{max(base):.2f} s in the {len(base)} processes that ran it on this one machine within minutes: the host's "
-           "speed drifts, so only rows of one command, which ran next to each other, compare.",
-           "", "Commands:", ""] + [f"{c['command']}. `{c['run']}`" for c in commands]
+    md = [f"# XLA options, host slices and dot precision: the training episode and the policy step ({card})", "",
+          f"`python scripts/xla_flags_report.py --dir {args.dir}`. The commands ran in this order on one held machine, "
+          "each variant in its own process; rows of one process ran side by side. `graphs` = `" + GRAPHS + "`."]
+    ep = [r for r in rows if r["bench"] == "episode"]
+    if ep:
+        md += ["", "Episode rows: one 36-agent Tail3 training episode of `scripts/bench_episode.py` (500 control steps, "
+               "host collection, after a warm-up episode), learning one epoch over the buffer; *episode at 50k rows* "
+               "scales the learning to a 200-episode run's mean buffer.", "",
+               "| command | options | precision | host slices | collect s | policy s | physics s | learn s (rows) | "
+               "ms per train step | episode at 50k rows s | vs the command's first row |",
+               "|---|---|---|---|---|---|---|---|---|---|---|"]
+        md += [f"| {r['command']} | {r['options']} | {r['precision']} | {r['slices']} | {r['collect_s']:.2f} | "
+               f"{r['policy_s']:.2f} | {r['physics_s']:.2f} | {r['learn_s']:.2f} ({r['buffer_rows']}) | "
+               f"{r['ms_per_train_step']:.3f} | {r['episode_50k_s']:.2f} | {r['vs_first']:.2f}× |" for r in ep]
+        base = [r["episode_50k_s"] for r in ep
+                if (r["options"], r["precision"], r["slices"]) == ("default", "highest", 1)]
+        if len(base) > 1:
+            md += ["", f"The same default episode (XLA's default options, float32 dots, one slice) took {min(base):.2f}–"
+                   f"{max(base):.2f} s in the {len(base)} processes that ran it on this one machine: the host's speed "
+                   "drifts, so only rows of one command, which ran next to each other, compare."]
+    po = [r for r in rows if r["bench"] == "policy"]
+    if po:
+        md += ["", "Policy rows: the 36-agent policy step of `scripts/bench_policy.py` (plan + exploration + adversary, "
+               "unrolled planner), median and p99 over its calls; the executed actions' largest difference from the "
+               "command's first variant.", "",
+               "| command | variant | options | precision | median ms | p99 ms | vs the command's first row | "
+               "max action difference |", "|---|---|---|---|---|---|---|---|"]
+        md += [f"| {r['command']} | {r['variant']} | {r['options']} | {r['precision']} | {r['median_ms']:.3f} | "
+               f"{r['p99_ms']:.3f} | {r['vs_first']:.2f}× | "
+               + ("–" if r["max_action_diff"] is None else f"{r['max_action_diff']:.1e}") + " |" for r in po]
+    md += ["", "Commands:", ""] + [f"{c['command']}. `{c['run']}`" for c in commands]
     write_results(args.out + ".json", dict(card=card, rows=rows, commands=commands), md)
 
 

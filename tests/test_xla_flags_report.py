@@ -38,3 +38,36 @@ def test_refuses_outputs_without_their_flags_or_from_several_cards(tmp_path):
     json.dump(rec, open(d / "be_graphs.json", "w"))
     with pytest.raises(ValueError, match="several cards"):
         xfr.rows_of(str(d))
+
+
+def test_policy_rows_compare_medians_and_actions_with_the_first_variant(tmp_path):
+    """BENCH=policy outputs: the 36-agent act rows only, each median over the command's first row, and each
+    variant's executed actions against the first variant's (act_<variant>.npz; none saved: no difference given)."""
+    import numpy as np
+
+    d = tmp_path / "p"
+    d.mkdir()
+    files = ["bp_default_r1.json", "bp_triton_any_r1.json", "bp_default_r2.json", "bp_graphs_r2.json"]
+    json.dump([{"command": 1, "bench": "policy", "run": "x", "files": files}], open(d / "commands.json", "w"))
+    medians = [4.0, 3.0, 5.0, 4.5]
+    for name, m in zip(files, medians):
+        json.dump({"info": {"device_kind": "Card X", "matmul_precision": "highest"},
+                   "rows": [{"agents": 1, "case": "act", "unroll": True, "median_ms": 1.0, "p99_ms": 1.1},
+                            {"agents": 36, "case": "act", "unroll": True, "median_ms": m, "p99_ms": m + 1}]},
+                  open(d / name, "w"))
+        (d / (name[:-5] + ".flags")).write_text(xfr.GRAPHS + "\n" if "graphs" in name else
+                                                 ("--xla_gpu_triton_gemm_any=true\n" if "triton" in name else "\n"))
+    np.savez(d / "act_default.npz", agents36_unrolled=np.zeros((36, 4)))
+    np.savez(d / "act_triton_any.npz", agents36_unrolled=np.full((36, 4), 2e-6))
+    xfr.main(["--dir", str(d), "--out", str(tmp_path / "t")])
+    rows = json.load(open(tmp_path / "t.json"))["rows"]
+    assert [r["variant"] for r in rows] == ["default", "triton_any", "default", "graphs"]
+    assert [r["options"] for r in rows] == ["default", "--xla_gpu_triton_gemm_any=true", "default", "graphs"]
+    assert [r["vs_first"] for r in rows] == pytest.approx([1.0, 0.75, 1.25, 1.125])
+    assert rows[1]["max_action_diff"] == pytest.approx(2e-6) and rows[0]["max_action_diff"] == 0.0
+    assert rows[3]["max_action_diff"] is None
+    assert "| 1 | triton_any | --xla_gpu_triton_gemm_any=true | highest | 3.000 | 4.000 | 0.75× | 2.0e-06 |" in \
+        open(tmp_path / "t.md").read()
+    json.dump([{"command": 1, "bench": "kernel", "run": "x", "files": files}], open(d / "commands.json", "w"))
+    with pytest.raises(ValueError, match="bench 'kernel'"):
+        xfr.rows_of(str(d))
