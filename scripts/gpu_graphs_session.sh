@@ -1,30 +1,33 @@
 #!/usr/bin/env bash
-# The whole Tail3 paper run (issue 5) with the fastest of XLA's default runtime options, CUDA graphs and two
-# alternating agent slices in the host driver (--host-slices 2), each call
+# The whole Tail3 paper run (issue 5) with the fastest of XLA's default options and the variants of
+# scripts/gpu_xla_flags_check.sh (CUDA graphs, Triton GEMM fusions, two alternating host slices), each call
 # the same command (chain them within the machine's warm window until "sweep exit code 0"):
 #   RUN=/tmp/runs/paper bash scripts/gpu_graphs_session.sh
 # The first call on a machine (no $RUN/xla_flags yet) times one 36-agent training episode under each of VARIANTS
-# (default: `default graphs graphs_slices2`; scripts/gpu_xla_flags_check.sh, FILL rows per agent, default 20,000;
+# (default: `default triton_any`, since `graphs` and `graphs_slices2` lost on an H200, results/xla_flags_gpu.md;
+# scripts/gpu_xla_flags_check.sh, FILL rows per agent, default 20,000;
 # its $OUT/xla_flags.tgz comes back) and keeps the fastest episode (collection + learning scaled to the run's mean
 # buffer of 50,000 rows) if it is at least 3 % faster than `default`. The choice is written to $RUN/xla_flags and
 # $RUN/host_slices, so every later call resumes the run under the same options. Then scripts/gpu_paper_session.sh
 # runs with what is left of CMD_LIMIT (default 560 s).
 # CHOOSE=<variant> skips the timing and takes that variant (when device time is short).
-# The options change how the same compiled programs are launched, not what they compute.
+# graphs and slices change how the same programs are launched; triton_any compiles the dots another way (float32,
+# other rounding), so the choice is kept for the whole run.
 set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
 mkdir -p "$RUN"
 G="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
-declare -A VF=([default]="" [graphs]="$G" [slices2]="" [graphs_slices2]="$G")
-declare -A VS=([default]=1 [graphs]=1 [slices2]=2 [graphs_slices2]=2)
+T="--xla_gpu_triton_gemm_any=true"
+declare -A VF=([default]="" [graphs]="$G" [triton_any]="$T" [slices2]="" [graphs_slices2]="$G")
+declare -A VS=([default]=1 [graphs]=1 [triton_any]=1 [slices2]=2 [graphs_slices2]=2)
 C=${CHOOSE:-time}
 if [ "$C" != time ]; then
   [ -n "${VS[$C]+x}" ] || { echo "CHOOSE=$C: allowed: time ${!VS[*]}" >&2; exit 2; }
   [ -f "$RUN/xla_flags" ] || { printf '%s' "${VF[$C]}" > "$RUN/xla_flags"; echo "${VS[$C]}" > "$RUN/host_slices"; }
 fi
 if [ ! -f "$RUN/xla_flags" ]; then
-  V=(${VARIANTS:-default graphs graphs_slices2})
+  V=(${VARIANTS:-default triton_any})
   FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} bash scripts/gpu_xla_flags_check.sh "${V[@]}"
   BEST=$(python3 - /tmp/xla_flags_out "${FILL:-20000}" "${V[@]}" <<'PY'
 import json, os, sys
