@@ -107,7 +107,8 @@ def parse_args(argv=None):
     p.add_argument("--host-slices", type=int, default=1,
                    help="native-MuJoCo driver: cut each group's agents into N equal slices whose control steps "
                         "alternate, so that one slice's physics runs on the host while the device plans the "
-                        "next slice's actions (default 1; N must divide --seeds); the same computations, "
+                        "next slice's actions (default 1; N must divide --seeds; runs on one device, the first "
+                        "with --devices all); the same computations, "
                         "recorded in the checkpoint fingerprint (a GPU may round batches of another size "
                         "differently)")
     p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
@@ -533,13 +534,15 @@ def group_setups(resolved: dict, tasks=None):
             agent = agent_lib.make(members[0][1], mpc_cfg, rollout=rollout)
             local = jax.local_devices()
             want = len(local) if resolved.get("devices", "all") == "all" else int(resolved["devices"])
+            if tcfg.host_slices > 1 and resolved.get("devices", "all") == "all":
+                want = 1  # slices alternate on one device (an explicit --devices N > 1 is refused when parsing)
             if want > len(local):
                 raise DeviceError(f"--devices {want}: only {len(local)} local devices are visible "
                                   f"({', '.join(d.device_kind for d in local)})")
             mesh = train.agent_mesh(len(labels), local[:want]) if want > 1 else None
-            if mesh is not None and tcfg.host_slices > 1:
-                raise DeviceError(f"--host-slices {tcfg.host_slices}: slices run on one device, and {want} are "
-                                  "visible; pass --devices 1 (or --host-slices 1 to spread the agents over them)")
+            if mesh is not None and tcfg.host_slices > 1:  # a sweep.json edited by hand
+                raise DeviceError(f"--host-slices {tcfg.host_slices}: slices run on one device, not {want}; use "
+                                  "--devices 1 (or --host-slices 1 to spread the agents over several)")
             trainer = train.make_trainer(agent, env, tcfg, mesh=mesh)
             # the episode count (and with it the buffer size of the smaller presets) and the checkpoint
             # interval may change on --resume: a run can be extended. A checkpoint from before a field existed

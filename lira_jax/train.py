@@ -212,7 +212,7 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
         pending[j] = (a, d)
 
     t0 = time.perf_counter()
-    for j in range(slices):
+    for j in range(slices if steps > 0 else 0):  # no step, no call: the carry comes back unchanged
         dispatch(j, 0)
     policy_s += time.perf_counter() - t0
     for t in range(steps):

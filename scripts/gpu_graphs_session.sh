@@ -26,9 +26,17 @@ if [ "$C" != time ]; then
   [ -n "${VS[$C]+x}" ] || { echo "CHOOSE=$C: allowed: time ${!VS[*]}" >&2; exit 2; }
   [ -f "$RUN/xla_flags" ] || { printf '%s' "${VF[$C]}" > "$RUN/xla_flags"; echo "${VS[$C]}" > "$RUN/host_slices"; }
 fi
+if [ ! -f "$RUN/xla_flags" ] && [ -f "$RUN/sweep.json" ]; then
+  # a run started without this script (XLA's defaults): it resumes as it began, with its own host slices
+  : > "$RUN/xla_flags"
+  python3 -c 'import json, sys; print(json.load(open(sys.argv[1])).get("host_slices", 1))' "$RUN/sweep.json" \
+    > "$RUN/host_slices"
+  echo "$RUN was started without a choice of options: it resumes under XLA's defaults"
+fi
 if [ ! -f "$RUN/xla_flags" ]; then
   V=(${VARIANTS:-default triton_any})
-  FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} bash scripts/gpu_xla_flags_check.sh "${V[@]}"
+  BENCH=episode REPEAT=1 SLICE_LIST= FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} \
+    bash scripts/gpu_xla_flags_check.sh "${V[@]}"
   BEST=$(python3 - /tmp/xla_flags_out "${FILL:-20000}" "${V[@]}" <<'PY'
 import json, os, sys
 o, fill, labels = sys.argv[1], int(sys.argv[2]), sys.argv[3:]

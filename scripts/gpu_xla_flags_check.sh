@@ -57,7 +57,9 @@ json.dump([{"command": 1, "bench": bench, "run": run, "files": files}], open(os.
           indent=1)
 PY
 }
-RUNLINE="BENCH=$BENCH REPEAT=$REPEAT STEPS=${STEPS:-500} FILL=${FILL:-50000} SLICE_LIST=\"${SLICE_LIST:--}\" bash scripts/gpu_xla_flags_check.sh ${ORDER[*]}"
+RUNLINE="BENCH=$BENCH REPEAT=$REPEAT STEPS=${STEPS:-500} FILL=${FILL:-50000} CALLS=${CALLS:-200} TIMEOUT=${TIMEOUT:-200}"
+[ -n "${SLICE_LIST:-}" ] && RUNLINE="$RUNLINE SLICE_LIST=\"$SLICE_LIST\""
+RUNLINE="$RUNLINE bash scripts/gpu_xla_flags_check.sh ${ORDER[*]}"
 pack() {
   manifest "$RUNLINE"
   [ -s "$O/commands.json" ] && python3 scripts/xla_flags_report.py --dir "$O" --out "$O/summary" > /dev/null 2>"$O/summary.log"

@@ -566,6 +566,48 @@ def test_host_driver_spin_wait_gives_the_same_episode_and_bad_modes_are_refused(
         train.TrainConfig(host_wait="x")
 
 
+def test_host_driver_slices_of_a_two_axis_batch_with_test_disturbances():
+    """``rollout_host(..., slices=N)`` on an [agents, episodes] batch with given disturbances (the evaluator's
+    shape): each call sees its slice of agents, every slice is stepped at every control step, and the episode and
+    the carry equal one slice's bit for bit; no step, no call."""
+    import jax
+    import jax.numpy as jnp
+
+    import envs.worm as worm
+    from lira_jax import train
+
+    env = worm.make("tail3", "mujoco", nthread=1)
+    w = jnp.asarray(np.random.default_rng(1).normal(size=(env.obs_size, env.action_size)), jnp.float32) / 5
+    shapes = []
+
+    @jax.jit
+    def policy(carry, obs, keys, t):
+        noise = jax.vmap(jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, t), (env.action_size,))))(keys)
+        return carry + obs.sum(axis=(1, 2)), jnp.tanh(obs @ w) + 0.1 * noise, jnp.zeros(obs.shape[:2] + (4,))
+
+    def step_fn(carry, obs, keys, t):
+        shapes.append(obs.shape[:2])
+        return policy(carry, obs, keys, t)
+
+    a, e, steps = 4, 3, 6
+    keys = jax.random.split(jax.random.key(5), a * e).reshape(a, e)
+    dist = np.random.default_rng(2).uniform(-1, 1, (a * e, steps, env.disturbance_size)).astype(np.float32)
+    outs = {}
+    for n in (1, 2, 4):
+        shapes.clear()
+        outs[n] = train.rollout_host(env, step_fn, jnp.zeros(a), keys, (a, e), steps, disturbances=dist, slices=n)
+        assert shapes == [(a // n, e)] * (n * steps)
+    for n in (2, 4):
+        np.testing.assert_array_equal(outs[1][0], outs[n][0])
+        for x, y in zip(outs[1][1][:4], outs[n][1][:4]):
+            np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(outs[1][1].disturbance, np.swapaxes(dist, 0, 1))  # the given d were applied
+    assert np.abs(outs[1][1].action).max() > 0.05
+    shapes.clear()
+    carry, ro = train.rollout_host(env, step_fn, jnp.ones(a), keys, (a, e), 0, slices=2)
+    assert shapes == [] and np.all(np.asarray(carry) == 1) and ro.obs.shape == (1, a * e, env.obs_size)
+
+
 def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tmp_path):
     """``--replay-unroll`` (lax.scan unroll of the replay) runs the same minibatch steps in the same order:
     three episodes of collection and replay (chunks of 4 minibatches, not a multiple of 3) give the same
@@ -602,7 +644,7 @@ def test_replay_unroll_gives_the_same_learning_and_is_part_of_the_fingerprint(tm
     assert e.value.code == 2
 
 
-def test_host_slices_collect_and_learn_the_same_and_bad_values_are_refused(tmp_path, capsys):
+def test_host_slices_collect_and_learn_the_same_and_bad_values_are_refused(tmp_path, capsys, monkeypatch):
     """``--host-slices 2`` (the agents in two slices whose control steps alternate, so that one slice's physics
     overlaps the device's planning of the other) computes exactly what one slice does on a CPU: the same episode,
     bit for bit, and after learning from it the same agents and buffers. It is part of the fingerprint (a GPU may
@@ -611,6 +653,14 @@ def test_host_slices_collect_and_learn_the_same_and_bad_values_are_refused(tmp_p
 
     from lira_jax import sweep, train
 
+    seen = []  # the slices the trainer's collection asked the driver for
+    real = train.rollout_host
+
+    def recording(*args, **kwargs):
+        seen.append(kwargs.get("slices", 1))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train, "rollout_host", recording)
     out = {}
     for n in (1, 2):
         resolved = sweep.resolve(sweep.parse_args(SMOKE_ARGS + ["--out", str(tmp_path / f"s{n}"), "--seeds", "2",
@@ -622,6 +672,7 @@ def test_host_slices_collect_and_learn_the_same_and_bad_values_are_refused(tmp_p
         state, ro = setup.trainer.collect(state, keys)
         state, metrics = setup.trainer.learn(state, keys)
         out[n] = (setup.fingerprint, ro, [np.asarray(x) for x in jax.tree.leaves(state)], metrics)
+    assert seen == [1, 2]
     assert out[1][0]["train"]["host_slices"] == 1 and out[2][0]["train"]["host_slices"] == 2
     for x, y in zip(out[1][1][:4], out[2][1][:4]):
         np.testing.assert_array_equal(x, y)
