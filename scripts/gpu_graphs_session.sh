@@ -17,15 +17,18 @@ set -u
 T0=$(date +%s)
 RUN=${RUN:-/tmp/runs/paper}; export RUN
 mkdir -p "$RUN"
-G="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
-T="--xla_gpu_triton_gemm_any=true"
-declare -A VF=([default]="" [graphs]="$G" [triton_any]="$T" [slices2]="" [graphs_slices2]="$G")
-declare -A VS=([default]=1 [graphs]=1 [triton_any]=1 [slices2]=2 [graphs_slices2]=2)
+. scripts/xla_variants.sh  # FLAGS, PREC, SLICES per label, shared with gpu_xla_flags_check.sh
+usable() {  # a label this script can run: known, and float32 dots (a precision variant is timed, not run here)
+  [ -n "${FLAGS[$1]+x}" ] && [ -z "${PREC[$1]+x}" ]
+}
+keep() { printf '%s' "${FLAGS[$1]}" > "$RUN/xla_flags"; echo "${SLICES[$1]:-1}" > "$RUN/host_slices"; }
 C=${CHOOSE:-time}
-if [ "$C" != time ]; then
-  [ -n "${VS[$C]+x}" ] || { echo "CHOOSE=$C: allowed: time ${!VS[*]}" >&2; exit 2; }
-  [ -f "$RUN/xla_flags" ] || { printf '%s' "${VF[$C]}" > "$RUN/xla_flags"; echo "${VS[$C]}" > "$RUN/host_slices"; }
-fi
+V=(${VARIANTS:-default triton_any})
+for l in $([ "$C" = time ] && echo "${V[@]}" || echo "$C"); do
+  usable "$l" || { echo "variant '$l': allowed: time (CHOOSE only) and" \
+    "$(for k in "${!FLAGS[@]}"; do usable "$k" && printf '%s ' "$k"; done)" >&2; exit 2; }
+done
+if [ "$C" != time ] && [ ! -f "$RUN/xla_flags" ]; then keep "$C"; fi
 if [ ! -f "$RUN/xla_flags" ] && [ -f "$RUN/sweep.json" ]; then
   # a run started without this script (XLA's defaults): it resumes as it began, with its own host slices
   : > "$RUN/xla_flags"
@@ -34,20 +37,20 @@ if [ ! -f "$RUN/xla_flags" ] && [ -f "$RUN/sweep.json" ]; then
   echo "$RUN was started without a choice of options: it resumes under XLA's defaults"
 fi
 if [ ! -f "$RUN/xla_flags" ]; then
-  V=(${VARIANTS:-default triton_any})
   BENCH=episode REPEAT=1 SLICE_LIST= FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} \
     bash scripts/gpu_xla_flags_check.sh "${V[@]}"
-  BEST=$(python3 - /tmp/xla_flags_out "${FILL:-20000}" "${V[@]}" <<'PY'
-import json, os, sys
-o, fill, labels = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-def episode(label):  # seconds of one episode at the run's mean buffer (learning is linear in the rows)
-    want = 2 if label.endswith("slices2") else 1
-    try:
-        r = next(r for r in json.load(open(os.path.join(o, f"be_{label}.json")))["rows"] if r["slices"] == want)
-    except (OSError, KeyError, StopIteration, ValueError):
-        return None
-    return r["collect_s"] + r["learn_s"] * 50_000 / fill
-t = {l: episode(l) for l in labels}
+  BEST=$(python3 - /tmp/xla_flags_out/summary.json $(for l in "${V[@]}"; do echo "$l=${SLICES[$l]:-1}"; done) <<'PY'
+import json, sys
+# each variant's episode at the run's mean buffer, as scripts/xla_flags_report.py computed it (its summary.json)
+path, slices = sys.argv[1], dict(a.split("=") for a in sys.argv[2:])  # label -> its own host slices
+try:
+    rows = json.load(open(path))["rows"]
+except (OSError, KeyError, ValueError):
+    rows = []
+t = {l: None for l in slices}
+for r in rows:
+    if r["variant"] in t and r["slices"] == int(slices[r["variant"]]):
+        t[r["variant"]] = r["episode_50k_s"]
 ok = {l: v for l, v in t.items() if v is not None}
 best = min(ok, key=ok.get) if ok else "default"
 if "default" in ok and ok[best] >= 0.97 * ok["default"]:
@@ -56,8 +59,8 @@ print(f"episode at 50k rows: {t} -> {best}", file=sys.stderr)
 print(best)
 PY
 )
-  [ -n "${VS[$BEST]+x}" ] || BEST=default
-  printf '%s' "${VF[$BEST]}" > "$RUN/xla_flags"; echo "${VS[$BEST]}" > "$RUN/host_slices"
+  usable "$BEST" || BEST=default
+  keep "$BEST"
 fi
 XLA_FLAGS=$(cat "$RUN/xla_flags"); export XLA_FLAGS
 S=$(cat "$RUN/host_slices" 2>/dev/null || echo 1)

@@ -1,0 +1,16 @@
+# The variants of scripts/gpu_xla_flags_check.sh and scripts/gpu_graphs_session.sh (sourced by both): per label
+# its XLA_FLAGS, its --matmul-precision where not highest, its --host-slices where not 1, and the default order.
+G="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+declare -A FLAGS=(
+  [default]=""
+  [graphs]="$G"
+  [graphs_lock]="$G --xla_gpu_require_exclusive_lock=true"
+  [graphs_unroll]="$G --xla_gpu_command_buffer_unroll_loops=true"
+  [graphs_bf16x6]="$G"
+  [triton_any]="--xla_gpu_triton_gemm_any=true"
+  [slices2]=""
+  [graphs_slices2]="$G"
+)
+declare -A PREC=([graphs_bf16x6]=BF16_BF16_F32_X6)  # the others: highest
+declare -A SLICES=([slices2]=2 [graphs_slices2]=2)  # --host-slices (the others: 1)
+ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6 triton_any slices2 graphs_slices2)
