@@ -187,26 +187,28 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
     _check_keys(keys, batch_shape)
     per, rows = batch_shape[0] // slices, b // slices  # agents and episodes per slice
     slice_shape = (per,) + tuple(batch_shape[1:])
+    agents = [slice(j * per, (j + 1) * per) for j in range(slices)]  # slice j's agents, and its flat episodes:
+    episodes = [slice(j * rows, (j + 1) * rows) for j in range(slices)]
     reset_keys = _fold_in(keys, 0).reshape(b)
     # each slice's worms are reset from their own keys: the same initial states as one reset of the batch
-    env_states = [env.reset_batch(reset_keys[j * rows:(j + 1) * rows], rows) for j in range(slices)]
+    env_states = [env.reset_batch(reset_keys[e], rows) for e in episodes]
     obs = np.zeros((steps + 1, b, env.obs_size), np.float32)
     act = np.zeros((steps, b, env.action_size), np.float32)
     dist = np.zeros((steps, b, env.disturbance_size), np.float32)
     rew = np.zeros((steps, b), np.float32)
-    for j, es in enumerate(env_states):
-        obs[0, j * rows:(j + 1) * rows] = es.obs
+    for e, es in zip(episodes, env_states):
+        obs[0, e] = es.obs
     policy_keys = shard_agents(_fold_in(keys, 1), mesh)  # unchanged without a mesh
     if slices == 1:
         carries, slice_keys = [carry], [policy_keys]
     else:
-        carries = [jax.tree.map(lambda x, j=j: x[j * per:(j + 1) * per], carry) for j in range(slices)]
-        slice_keys = [policy_keys[j * per:(j + 1) * per] for j in range(slices)]
+        carries = [jax.tree.map(lambda x, s=s: x[s], carry) for s in agents]
+        slice_keys = [policy_keys[s] for s in agents]
     pending = [None] * slices
     policy_s = env_s = 0.0
 
     def dispatch(j, t):  # asynchronous: returns once the device has the work
-        o = obs[t, j * rows:(j + 1) * rows].reshape(slice_shape + (env.obs_size,))
+        o = obs[t, episodes[j]].reshape(slice_shape + (env.obs_size,))
         o = shard_agents(o, mesh) if mesh is not None else jnp.asarray(o)
         carries[j], a, d = step_fn(carries[j], o, slice_keys[j], t)
         pending[j] = (a, d)
@@ -216,8 +218,7 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
         dispatch(j, 0)
     policy_s += time.perf_counter() - t0
     for t in range(steps):
-        for j in range(slices):
-            lo, hi = j * rows, (j + 1) * rows
+        for j, e in enumerate(episodes):
             t0 = time.perf_counter()
             a, d = pending[j]
             if spin:
@@ -225,14 +226,14 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
                     time.sleep(0)  # lets other Python threads (a checkpoint write) take the GIL
             a, d = jax.device_get((a, d))  # one synchronisation for both
             a = a.reshape(rows, -1)
-            d = d.reshape(rows, -1) if disturbances is None else disturbances[lo:hi, t]
+            d = d.reshape(rows, -1) if disturbances is None else disturbances[e, t]
             t1 = time.perf_counter()
             env_states[j] = env.step_batch(env_states[j], a, d)
             t2 = time.perf_counter()
             env_s += t2 - t1
             policy_s += t1 - t0
-            act[t, lo:hi], dist[t, lo:hi], rew[t, lo:hi] = a, d, env_states[j].reward
-            obs[t + 1, lo:hi] = env_states[j].obs
+            act[t, e], dist[t, e], rew[t, e] = a, d, env_states[j].reward
+            obs[t + 1, e] = env_states[j].obs
             if t + 1 < steps:
                 t3 = time.perf_counter()
                 dispatch(j, t + 1)
