@@ -76,7 +76,7 @@ def rows_of(directory: str) -> tuple[list, str, list]:
                     rows.append(dict(base, median_ms=r["median_ms"], p99_ms=r["p99_ms"], cost=r["median_ms"]))
                 else:
                     episode = r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"]
-                    rows.append(dict(base, slices=r.get("slices", 1), buffer_rows=r["buffer_rows"],
+                    rows.append(dict(base, slices=r.get("slices", 1), steps=r["steps"], buffer_rows=r["buffer_rows"],
                                      collect_s=r["collect_s"], policy_s=r["policy_s"], physics_s=r["env_s"],
                                      learn_s=r["learn_s"], ms_per_train_step=1e3 / r["train_steps_per_s"],
                                      episode_50k_s=episode, cost=episode))
@@ -101,8 +101,9 @@ def main(argv=None):
           "each variant in its own process; rows of one process ran side by side. `graphs` = `" + GRAPHS + "`."]
     ep = [r for r in rows if r["bench"] == "episode"]
     if ep:
-        md += ["", "Episode rows: one 36-agent Tail3 training episode of `scripts/bench_episode.py` (500 control steps, "
-               "host collection, after a warm-up episode), learning one epoch over the buffer; *episode at 50k rows* "
+        steps = "/".join(str(n) for n in sorted({r["steps"] for r in ep}))
+        md += ["", f"Episode rows: one 36-agent Tail3 training episode of `scripts/bench_episode.py` ({steps} control "
+               "steps, host collection, after a warm-up episode), learning one epoch over the buffer; *episode at 50k rows* "
                "scales the learning to a 200-episode run's mean buffer.", "",
                "| command | options | precision | host slices | collect s | policy s | physics s | learn s (rows) | "
                "ms per train step | episode at 50k rows s | vs the command's first row |",
