@@ -61,10 +61,11 @@ def bench(agents: int, collect: str, steps: int, fill: int, candidates: int, tas
     tr, st = setup(agents, collect, steps, max(fill, steps) + steps, candidates, task, threads, rollout, wait,
                    slices)
     t0 = time.perf_counter()
-    st, _ = tr.collect(st, jax.random.split(jax.random.key(1), agents))
+    # block: the jit driver's episode is dispatched asynchronously (the host driver synchronises every step)
+    st, _ = jax.block_until_ready(tr.collect(st, jax.random.split(jax.random.key(1), agents)))
     warm_collect = time.perf_counter() - t0
     t0 = time.perf_counter()
-    st, ro = tr.collect(st, jax.random.split(jax.random.key(2), agents))
+    st, ro = jax.block_until_ready(tr.collect(st, jax.random.split(jax.random.key(2), agents)))
     collect_s = time.perf_counter() - t0
     st = fill_buffers(st, ro, fill)
     t0 = time.perf_counter()

@@ -37,7 +37,7 @@ if [ ! -f "$RUN/xla_flags" ] && [ -f "$RUN/sweep.json" ]; then
   echo "$RUN was started without a choice of options: it resumes under XLA's defaults"
 fi
 if [ ! -f "$RUN/xla_flags" ]; then
-  BENCH=episode REPEAT=1 SLICE_LIST= FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} \
+  BENCH=episode COLLECT=host REPEAT=1 SLICE_LIST= FILL=${FILL:-20000} TIMEOUT=${TIMEOUT:-150} \
     bash scripts/gpu_xla_flags_check.sh "${V[@]}"
   BEST=$(python3 - /tmp/xla_flags_out/summary.json $(for l in "${V[@]}"; do echo "$l=${SLICES[$l]:-1}"; done) <<'PY'
 import json, sys

@@ -4,6 +4,8 @@
 #   BENCH=episode (default): scripts/bench_episode.py with the sweep's Tail3 paper trainer, 36 agents, host
 #     collection, STEPS control steps (500), learning timed over one epoch of FILL rows per agent (default 50,000:
 #     the mean buffer of a 200-episode run);
+#   COLLECT="host jit" (episode only) also times the MJX driver (the whole episode as one program) in each process,
+#     after the host driver: the graphs options can capture its loops (the scan, MJX's solver) on the device;
 #   BENCH=policy: scripts/bench_policy.py, the 36-agent policy step alone (median of 200 calls; less exposed to the
 #     host's drift than one episode), with the executed actions saved to compare the variants' numbers.
 # Variants: `graphs*` launch the same programs as CUDA graphs (loops and conditionals too, graphs of any size, one
@@ -24,8 +26,12 @@ set -u
 O=/tmp/xla_flags_out; rm -rf "$O"; mkdir -p "$O"
 . scripts/xla_variants.sh  # FLAGS, PREC, SLICES per label; ORDER
 [ $# -ge 1 ] && ORDER=("$@")
-BENCH=${BENCH:-episode}; REPEAT=${REPEAT:-1}
+BENCH=${BENCH:-episode}; REPEAT=${REPEAT:-1}; COLLECT=${COLLECT:-host}
 case "$BENCH" in episode|policy) ;; *) echo "BENCH=$BENCH: allowed: episode, policy" >&2; exit 2 ;; esac
+for c in $COLLECT; do
+  case "$c" in host|jit) ;; *) echo "COLLECT=$COLLECT: allowed: host, jit or both ('host jit'), episode only" >&2; exit 2 ;; esac
+done
+[ "$BENCH" = policy ] && [ "$COLLECT" != host ] && { echo "COLLECT=$COLLECT times an episode: use BENCH=episode" >&2; exit 2; }
 [[ "$REPEAT" =~ ^[1-9][0-9]*$ ]] || { echo "REPEAT=$REPEAT: allowed: an integer >= 1" >&2; exit 2; }
 for l in "${ORDER[@]}"; do
   [ -n "${FLAGS[$l]+x}" ] || { echo "unknown variant '$l'; allowed: ${!FLAGS[*]}" >&2; exit 2; }
@@ -44,7 +50,7 @@ json.dump([{"command": 1, "bench": bench, "run": run, "files": files}], open(os.
           indent=1)
 PY
 }
-RUNLINE="BENCH=$BENCH REPEAT=$REPEAT STEPS=${STEPS:-500} FILL=${FILL:-50000} CALLS=${CALLS:-200} TIMEOUT=${TIMEOUT:-200}"
+RUNLINE="BENCH=$BENCH COLLECT=\"$COLLECT\" REPEAT=$REPEAT STEPS=${STEPS:-500} FILL=${FILL:-50000} CALLS=${CALLS:-200} TIMEOUT=${TIMEOUT:-200}"
 [ -n "${SLICE_LIST:-}" ] && RUNLINE="$RUNLINE SLICE_LIST=\"$SLICE_LIST\""
 RUNLINE="$RUNLINE bash scripts/gpu_xla_flags_check.sh ${ORDER[*]}"
 pack() {
@@ -57,7 +63,7 @@ for r in $(seq 1 "$REPEAT"); do
     n="be_$l"; [ "$BENCH" = policy ] && n="bp_$l"; [ "$REPEAT" -gt 1 ] && n="${n}_r$r"
     echo "== $n: XLA_FLAGS='${FLAGS[$l]}' precision ${PREC[$l]:-highest}"
     if [ "$BENCH" = episode ]; then
-      XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect host \
+      XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect $COLLECT \
         --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" \
         --slices ${SLICE_LIST:-${SLICES[$l]:-1}} --out "$O/$n.json" > "$O/$n.log" 2>&1
     else

@@ -32,6 +32,11 @@ def _options(flags: str) -> str:
     return "graphs" + flags[len(GRAPHS):] if flags.startswith(GRAPHS) else (flags or "default")
 
 
+def _s(x: float) -> str:
+    """Seconds for the table; the jit driver has no policy/physics split (NaN): a dash."""
+    return "–" if x != x else f"{x:.2f}"
+
+
 def _variant(name: str) -> str:
     """``bp_triton_any_r2.json`` -> ``triton_any`` (the label of gpu_xla_flags_check.sh)."""
     stem = name[:-len(".json")]
@@ -76,7 +81,7 @@ def rows_of(directory: str) -> tuple[list, str, list]:
                     rows.append(dict(base, median_ms=r["median_ms"], p99_ms=r["p99_ms"], cost=r["median_ms"]))
                 else:
                     episode = r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"]
-                    rows.append(dict(base, slices=r.get("slices", 1), steps=r["steps"], buffer_rows=r["buffer_rows"],
+                    rows.append(dict(base, driver=r.get("collect", "host"), slices=r.get("slices", 1), steps=r["steps"], buffer_rows=r["buffer_rows"],
                                      collect_s=r["collect_s"], policy_s=r["policy_s"], physics_s=r["env_s"],
                                      learn_s=r["learn_s"], ms_per_train_step=1e3 / r["train_steps_per_s"],
                                      episode_50k_s=episode, cost=episode))
@@ -103,19 +108,20 @@ def main(argv=None):
     if ep:
         steps = "/".join(str(n) for n in sorted({r["steps"] for r in ep}))
         md += ["", f"Episode rows: one 36-agent Tail3 training episode of `scripts/bench_episode.py` ({steps} control "
-               "steps, host collection, after a warm-up episode), learning one epoch over the buffer; *episode at 50k rows* "
+               "steps after a warm-up episode; driver `host`: native MuJoCo stepped by the host, `jit`: the whole episode in "
+               "one program with MJX physics), learning one epoch over the buffer; *episode at 50k rows* "
                "scales the learning to a 200-episode run's mean buffer.", "",
-               "| command | options | precision | host slices | collect s | policy s | physics s | learn s (rows) | "
+               "| command | options | precision | driver | host slices | collect s | policy s | physics s | learn s (rows) | "
                "ms per train step | episode at 50k rows s | vs the command's first row |",
-               "|---|---|---|---|---|---|---|---|---|---|---|"]
-        md += [f"| {r['command']} | {r['options']} | {r['precision']} | {r['slices']} | {r['collect_s']:.2f} | "
-               f"{r['policy_s']:.2f} | {r['physics_s']:.2f} | {r['learn_s']:.2f} ({r['buffer_rows']}) | "
+               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        md += [f"| {r['command']} | {r['options']} | {r['precision']} | {r['driver']} | {r['slices']} | {r['collect_s']:.2f} | "
+               f"{_s(r['policy_s'])} | {_s(r['physics_s'])} | {r['learn_s']:.2f} ({r['buffer_rows']}) | "
                f"{r['ms_per_train_step']:.3f} | {r['episode_50k_s']:.2f} | {r['vs_first']:.2f}× |" for r in ep]
         base = [r["episode_50k_s"] for r in ep
-                if (r["options"], r["precision"], r["slices"]) == ("default", "highest", 1)]
+                if (r["options"], r["precision"], r["driver"], r["slices"]) == ("default", "highest", "host", 1)]
         if len(base) > 1:
-            md += ["", f"The same default episode (XLA's default options, float32 dots, one slice) took {min(base):.2f}–"
-                   f"{max(base):.2f} s in the {len(base)} processes that ran it on this one machine: the host's speed "
+            md += ["", f"The same default episode (host driver, XLA's default options, float32 dots, one slice) took "
+                   f"{min(base):.2f}–{max(base):.2f} s in the {len(base)} processes that ran it on this one machine: the host's speed "
                    "drifts, so only rows of one command, which ran next to each other, compare."]
     po = [r for r in rows if r["bench"] == "policy"]
     if po:

@@ -8,9 +8,10 @@ declare -A FLAGS=(
   [graphs_unroll]="$G --xla_gpu_command_buffer_unroll_loops=true"
   [graphs_bf16x6]="$G"
   [triton_any]="--xla_gpu_triton_gemm_any=true"
+  [graphs_triton]="$G --xla_gpu_triton_gemm_any=true"
   [slices2]=""
   [graphs_slices2]="$G"
 )
 declare -A PREC=([graphs_bf16x6]=BF16_BF16_F32_X6)  # the others: highest
 declare -A SLICES=([slices2]=2 [graphs_slices2]=2)  # --host-slices (the others: 1)
-ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6 triton_any slices2 graphs_slices2)
+ORDER=(default graphs graphs_lock graphs_unroll graphs_bf16x6 triton_any graphs_triton slices2 graphs_slices2)
