@@ -95,6 +95,33 @@ def _store_again(buffers, ro):
     return jax.jit(jax.vmap(buffer_lib.add))(buffers, rows)
 
 
+def _write(args, rows, dev):
+    """The results so far (after every row: a timed-out process keeps its finished rows)."""
+    import jax
+
+    for r in rows:
+        base = next((b for b in rows if (b["collect"], b["wait"], b["slices"]) == (r["collect"], r["wait"], r["slices"])
+                     and b["agents"] == 1), None)
+        if base:
+            r["speedup_vs_1_agent"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
+    out = args.out or f"results/bench_episode_{dev.platform}.json"
+    info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
+                matmul_precision=args.precision, cpu_count=os.cpu_count(), planner="unrolled", rollout=args.rollout)
+    md = [f"# One training episode ({info['device_kind']}, jax {info['jax']}, precision {args.precision}, "
+          f"rollout {args.rollout})", "",
+          f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
+          f"over {args.fill} rows per agent in minibatches of 32.", "",
+          "| driver | wait | slices | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "
+          "agent-episodes/s | speed-up vs 1 |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['collect']} | {r['wait']} | {r['slices']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
+                  f"{r['control_steps_per_s']:.0f} | "
+                  f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
+                  + (f"{r['speedup_vs_1_agent']:.1f} |" if "speedup_vs_1_agent" in r else "– (no 1-agent row) |"))
+    write_results(out, dict(info=info, rows=rows), md)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--agents", type=int, nargs="+", default=[1, 36])
@@ -130,27 +157,7 @@ def main():
                     r["wait"], r["slices"] = wait, n
                     print(json.dumps(r), flush=True)
                     rows.append(r)
-    for r in rows:
-        base = next((b for b in rows if (b["collect"], b["wait"], b["slices"]) == (r["collect"], r["wait"], r["slices"])
-                     and b["agents"] == 1), None)
-        if base:
-            r["speedup_vs_1_agent"] = r["agent_episodes_per_s"] / base["agent_episodes_per_s"]
-    out = args.out or f"results/bench_episode_{dev.platform}.json"
-    info = dict(platform=dev.platform, device_kind=dev.device_kind, jax=jax.__version__,
-                matmul_precision=args.precision, cpu_count=os.cpu_count(), planner="unrolled", rollout=args.rollout)
-    md = [f"# One training episode ({info['device_kind']}, jax {info['jax']}, precision {args.precision}, "
-          f"rollout {args.rollout})", "",
-          f"{args.task}, {args.steps} control steps, {args.candidates} candidates, K = 4; learning = one epoch "
-          f"over {args.fill} rows per agent in minibatches of 32.", "",
-          "| driver | wait | slices | agents | collect s | policy s | physics s | control steps/s | learn s | train steps/s | "
-          "agent-episodes/s | speed-up vs 1 |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        md.append(f"| {r['collect']} | {r['wait']} | {r['slices']} | {r['agents']} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | {r['env_s']:.2f} | "
-                  f"{r['control_steps_per_s']:.0f} | "
-                  f"{r['learn_s']:.2f} | {r['train_steps_per_s']:.0f} | {r['agent_episodes_per_s']:.3f} | "
-                  + (f"{r['speedup_vs_1_agent']:.1f} |" if "speedup_vs_1_agent" in r else "– (no 1-agent row) |"))
-    write_results(out, dict(info=info, rows=rows), md)
+                    _write(args, rows, dev)
 
 
 if __name__ == "__main__":
