@@ -71,3 +71,17 @@ def test_policy_rows_compare_medians_and_actions_with_the_first_variant(tmp_path
     json.dump([{"command": 1, "bench": "kernel", "run": "x", "files": files}], open(d / "commands.json", "w"))
     with pytest.raises(ValueError, match="bench 'kernel'"):
         xfr.rows_of(str(d))
+
+
+def test_jit_driver_rows_have_no_policy_physics_split(tmp_path):
+    """COLLECT=jit outputs (the whole episode as one MJX program): the driver column says jit, and the policy and
+    physics cells, which that driver cannot time apart (NaN in the outputs), are dashes, not 'nan'."""
+    src = os.path.join(ROOT, "results", "xla_flags_jit_h200")
+    xfr.main(["--dir", src, "--out", str(tmp_path / "j")])
+    got = json.load(open(tmp_path / "j.json"))
+    assert got == json.load(open(os.path.join(src, "summary.json")))
+    assert [(r["variant"], r["driver"]) for r in got["rows"]] == [("graphs", "jit"), ("default", "jit")]
+    md = open(tmp_path / "j.md").read()
+    rows = [line for line in md.splitlines() if line.startswith("| 1 |")]
+    assert len(rows) == 2 and all("| jit | 1 | " in line and "| – | – |" in line for line in rows)
+    assert "nan" not in md

@@ -1,0 +1,110 @@
+"""How far issue 5's 15-minute target is from every 36-agent training episode measured on a GPU.
+
+The whole Tail3 paper run is 200 training episodes of the 36 agents as one program, then the evaluation, plus the
+start-up. Each measured episode (``scripts/bench_episode.py``: 500 control steps of collection after a warm-up
+episode, and one replay epoch whose time is scaled to the run's mean buffer of 50,000 rows per agent) gives an
+estimate of the whole run:
+
+    200 × episode + start-up (one compile: the floor of ``run_time_budget``) + evaluation (as measured in the run)
+
+and the target gives the episode time it needs: (900 s − start-up − evaluation) / 200. The estimate leaves out
+the checkpoints and resumes and assumes the host's speed of that one episode for the whole run, so it is a lower
+bound for a run on that machine. The run's own mean episode (its collection and learning over 200) is listed too.
+
+Inputs: the outputs of ``scripts/bench_episode.py`` (``rows`` with ``agents``, ``collect_s``, ``learn_s``,
+``buffer_rows``) and of ``scripts/xla_flags_report.py`` (``rows`` with ``episode_50k_s``), and the run's time budget
+(``results/run_time_budget_tail3.json``) for the start-up and evaluation.
+
+    python scripts/target_estimate.py [--out results/target_estimate]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _results import write_results  # noqa: E402
+
+TARGET_S = 900.0
+EPISODES = 200
+MEAN_ROWS = 50_000
+BUDGET = "results/run_time_budget_tail3.json"
+#: (file, what it is) of every 36-agent paper-episode measurement on a GPU, oldest first
+SOURCES = (
+    ("results/bench_episode_gpu_fill10k.json", "bench_episode (committed 2026-12-14), host A"),
+    ("results/bench_episode_gpu.json", "bench_episode (committed 2026-12-14), host B"),
+    ("results/xla_flags_gpu.json", "flags check, 2026-12-23"),
+    ("results/xla_flags_h100/summary.json", "flags check, 2026-12-24"),
+    ("results/xla_flags_jit_h200/summary.json", "flags check, 2026-12-24"),
+)
+
+
+def episodes_of(path: str, label: str) -> list:
+    """The 36-agent episode rows of one output, each with its episode time at the run's mean buffer."""
+    with open(path) as f:
+        d = json.load(f)
+    card = d["card"] if "card" in d else d["info"]["device_kind"]
+    out = []
+    for r in d["rows"]:
+        if r.get("bench", "episode") != "episode" or r.get("agents", 36) != 36:
+            continue
+        episode = r.get("episode_50k_s", r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"])
+        out.append(dict(source=path, label=label, card=card, driver=r.get("driver", r.get("collect", "host")),
+                        options=r.get("options", "default"), precision=r.get("precision", "highest"),
+                        slices=r.get("slices", 1), collect_s=r["collect_s"],
+                        learn_50k_s=episode - r["collect_s"], episode_s=episode))
+    return out
+
+
+def estimate(rows: list, startup_s: float, eval_s: float) -> dict:
+    for r in rows:
+        r["run_estimate_s"] = EPISODES * r["episode_s"] + startup_s + eval_s
+    need = (TARGET_S - startup_s - eval_s) / EPISODES
+    best = {}
+    for r in rows:
+        if r["card"] not in best or r["episode_s"] < best[r["card"]]["episode_s"]:
+            best[r["card"]] = r
+    return dict(startup_s=startup_s, eval_s=eval_s, target_s=TARGET_S, episode_needed_s=need, rows=rows,
+                best={c: dict(episode_s=r["episode_s"], run_estimate_s=r["run_estimate_s"],
+                              speedup_needed=r["episode_s"] / need, source=r["source"]) for c, r in best.items()})
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--budget", default=BUDGET)
+    ap.add_argument("--out", default="results/target_estimate")
+    args = ap.parse_args(argv)
+    with open(args.budget) as f:
+        b = json.load(f)
+    parts = {p["part"].split(" ")[0]: p for p in b["parts"]}
+    startup, ev = parts["start-up,"]["floor_s"], parts["evaluation"]["measured_s"]
+    run = sum(p["measured_s"] for k, p in parts.items() if k in ("policy", "physics", "collection", "learning"))
+    rows = [dict(source=b["run"], label="the run's mean episode", card=b["device"], driver="host", options="default",
+                 precision="highest", slices=1, collect_s=sum(parts[k]["measured_s"] for k in ("policy", "physics",
+                                                                                              "collection")) / EPISODES,
+                 learn_50k_s=parts["learning"]["measured_s"] / EPISODES, episode_s=run / EPISODES)]
+    rows += [r for path, label in SOURCES for r in episodes_of(path, label)]
+    res = estimate(rows, startup, ev)
+    md = ["# Issue 5's 15-minute target against every measured 36-agent training episode", "",
+          f"`python scripts/target_estimate.py`. Whole-run estimate = {EPISODES} × episode + start-up {startup:.0f} s "
+          f"(one compile) + evaluation {ev:.0f} s (both from `{args.budget}`, the Tail3 run on an H100); the episode is "
+          "collection + learning scaled to the run's mean buffer of 50,000 rows. It leaves out checkpoints and resumes "
+          "and assumes the episode's host speed for the whole run: a lower bound for a run on that machine (the "
+          f"H100 run itself: {b['total_s']:.0f} s). **The target needs an episode of at most "
+          f"{res['episode_needed_s']:.2f} s.**", "",
+          "| measurement: file | card | driver | options | precision | host slices | collect s | learning at 50k rows s | "
+          "episode s | whole-run estimate s (min) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    md += [f"| {r['label']}: `{r['source']}` | {r['card']} | "
+           f"{r['driver']} | {r['options']} | {r['precision']} | {r['slices']} | {r['collect_s']:.2f} | "
+           f"{r['learn_50k_s']:.2f} | {r['episode_s']:.2f} | {r['run_estimate_s']:.0f} "
+           f"({r['run_estimate_s'] / 60:.1f}) |" for r in rows]
+    md += ["", "Fastest episode per card, and the speed-up it would still need:", ""]
+    md += [f"- {c}: {v['episode_s']:.2f} s → whole run ≥ {v['run_estimate_s']:.0f} s "
+           f"({v['run_estimate_s'] / 60:.1f} min); {v['speedup_needed']:.2f}× faster needed" for c, v in res["best"].items()]
+    write_results(args.out + ".json", res, md)
+
+
+if __name__ == "__main__":
+    main()
