@@ -5,7 +5,8 @@
 #     collection, STEPS control steps (500), learning timed over one epoch of FILL rows per agent (default 50,000:
 #     the mean buffer of a 200-episode run);
 #   COLLECT="host jit" (episode only) also times the MJX driver (the whole episode as one program) in each process,
-#     after the host driver: the graphs options can capture its loops (the scan, MJX's solver) on the device;
+#     after the host driver: the graphs options can capture its loops (the scan, MJX's solver) on the device
+#     (each driver compiles and warms up in the process: give TIMEOUT about 120 s per driver at FILL=50000);
 #   BENCH=policy: scripts/bench_policy.py, the 36-agent policy step alone (median of 200 calls; less exposed to the
 #     host's drift than one episode), with the executed actions saved to compare the variants' numbers.
 # Variants: `graphs*` launch the same programs as CUDA graphs (loops and conditionals too, graphs of any size, one
@@ -28,10 +29,12 @@ O=/tmp/xla_flags_out; rm -rf "$O"; mkdir -p "$O"
 [ $# -ge 1 ] && ORDER=("$@")
 BENCH=${BENCH:-episode}; REPEAT=${REPEAT:-1}; COLLECT=${COLLECT:-host}
 case "$BENCH" in episode|policy) ;; *) echo "BENCH=$BENCH: allowed: episode, policy" >&2; exit 2 ;; esac
-for c in $COLLECT; do
-  case "$c" in host|jit) ;; *) echo "COLLECT=$COLLECT: allowed: host, jit or both ('host jit'), episode only" >&2; exit 2 ;; esac
+read -ra CA <<< "$COLLECT"  # the drivers, in order
+[ ${#CA[@]} -ge 1 ] || { echo "COLLECT='$COLLECT': allowed: host, jit or both ('host jit')" >&2; exit 2; }
+for c in "${CA[@]}"; do
+  case "$c" in host|jit) ;; *) echo "COLLECT='$COLLECT': allowed: host, jit or both ('host jit')" >&2; exit 2 ;; esac
 done
-[ "$BENCH" = policy ] && [ "$COLLECT" != host ] && { echo "COLLECT=$COLLECT times an episode: use BENCH=episode" >&2; exit 2; }
+[ "$BENCH" = policy ] && [ "${CA[*]}" != host ] && { echo "COLLECT='$COLLECT' times an episode: use BENCH=episode" >&2; exit 2; }
 [[ "$REPEAT" =~ ^[1-9][0-9]*$ ]] || { echo "REPEAT=$REPEAT: allowed: an integer >= 1" >&2; exit 2; }
 for l in "${ORDER[@]}"; do
   [ -n "${FLAGS[$l]+x}" ] || { echo "unknown variant '$l'; allowed: ${!FLAGS[*]}" >&2; exit 2; }
@@ -63,7 +66,7 @@ for r in $(seq 1 "$REPEAT"); do
     n="be_$l"; [ "$BENCH" = policy ] && n="bp_$l"; [ "$REPEAT" -gt 1 ] && n="${n}_r$r"
     echo "== $n: XLA_FLAGS='${FLAGS[$l]}' precision ${PREC[$l]:-highest}"
     if [ "$BENCH" = episode ]; then
-      XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect $COLLECT \
+      XLA_FLAGS="${FLAGS[$l]}" timeout "${TIMEOUT:-200}" python3 scripts/bench_episode.py --agents 36 --collect "${CA[@]}" \
         --steps "${STEPS:-500}" --fill "${FILL:-50000}" --precision "${PREC[$l]:-highest}" \
         --slices ${SLICE_LIST:-${SLICES[$l]:-1}} --out "$O/$n.json" > "$O/$n.log" 2>&1
     else

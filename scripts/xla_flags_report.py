@@ -8,7 +8,8 @@ writes ``OUT.{json,md}``.
   linear in the rows), which is what the whole run's training time is 200 times.
 - ``policy``: outputs of ``scripts/bench_policy.py``, the 36-agent policy step's median over its calls; with the
   executed actions of each variant (``act_<variant>.npz``), their largest difference from the first variant's.
-Every row is also given as a ratio to its command's first row (the rows of one command ran next to each other).
+Every row is also given as a ratio to its command's first row of the same driver (the rows of one command ran next to
+each other).
 
     python scripts/xla_flags_report.py [--dir results/xla_flags_gpu] [--out results/xla_flags_gpu]
 """
@@ -88,7 +89,8 @@ def rows_of(directory: str) -> tuple[list, str, list]:
     if len(cards) != 1:
         raise ValueError(f"{directory}: outputs from several cards {sorted(cards)}; one table compares one card")
     for r in rows:
-        first = next(x for x in rows if x["command"] == r["command"])
+        # policy rows, and episode rows of the same driver: a jit row is not a flags effect against a host row
+        first = next(x for x in rows if x["command"] == r["command"] and x.get("driver") == r.get("driver"))
         r["vs_first"] = r["cost"] / first["cost"]
         if r["bench"] == "policy":
             r["max_action_diff"] = _max_diff(directory, first["variant"], r["variant"])
@@ -112,7 +114,7 @@ def main(argv=None):
                "one program with MJX physics), learning one epoch over the buffer; *episode at 50k rows* "
                "scales the learning to a 200-episode run's mean buffer.", "",
                "| command | options | precision | driver | host slices | collect s | policy s | physics s | learn s (rows) | "
-               "ms per train step | episode at 50k rows s | vs the command's first row |",
+               "ms per train step | episode at 50k rows s | vs the command's first row of its driver |",
                "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         md += [f"| {r['command']} | {r['options']} | {r['precision']} | {r['driver']} | {r['slices']} | {r['collect_s']:.2f} | "
                f"{_s(r['policy_s'])} | {_s(r['physics_s'])} | {r['learn_s']:.2f} ({r['buffer_rows']}) | "

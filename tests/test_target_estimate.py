@@ -21,14 +21,18 @@ def test_committed_table_regenerates(tmp_path, monkeypatch):
 
 
 def test_estimate_arithmetic():
-    """200 episodes + start-up + evaluation; the episode the target needs; the best row per card."""
-    rows = [dict(card="A", episode_s=4.0, source="a"), dict(card="A", episode_s=5.0, source="b"),
-            dict(card="B", episode_s=3.0, source="c")]
-    res = te.estimate(rows, startup_s=40.0, eval_s=60.0)
-    assert [r["run_estimate_s"] for r in rows] == [900.0, 1100.0, 700.0]
-    assert res["episode_needed_s"] == pytest.approx(4.0)
-    assert res["best"]["A"]["source"] == "a" and res["best"]["A"]["speedup_needed"] == pytest.approx(1.0)
-    assert res["best"]["B"]["speedup_needed"] == pytest.approx(0.75)
+    """200 episodes + start-up + the card's evaluation; the episode the target needs per card; the fastest float32
+    row per card (a faster row of another dot precision is listed but not taken); an unknown card is refused."""
+    row = lambda card, ep, src, prec="highest": dict(card=card, episode_s=ep, source=src, precision=prec, label=src)  # noqa: E731
+    rows = [row("A", 4.0, "a"), row("A", 5.0, "b"), row("A", 3.5, "bf16", "BF16_BF16_F32_X6"), row("B", 3.0, "c")]
+    res = te.estimate(rows, startup_s=40.0, eval_s={"A": 60.0, "B": 20.0})
+    assert [r["run_estimate_s"] for r in rows] == [900.0, 1100.0, 800.0, 660.0]
+    assert res["episode_needed_s"] == {"A": pytest.approx(4.0), "B": pytest.approx(4.2)}
+    assert res["best"]["A"]["source"] == "a" and res["best"]["A"]["row"] == 1
+    assert res["best"]["A"]["speedup_needed"] == pytest.approx(1.0)
+    assert res["best"]["B"]["speedup_needed"] == pytest.approx(3.0 / 4.2)
+    with pytest.raises(ValueError, match="no evaluation time for card 'C'"):
+        te.estimate([row("C", 1.0, "x")], startup_s=40.0, eval_s={"A": 60.0})
 
 
 def test_episode_rows_scale_learning_to_the_mean_buffer(tmp_path):
@@ -44,6 +48,6 @@ def test_episode_rows_scale_learning_to_the_mean_buffer(tmp_path):
     json.dump({"card": "Card", "rows": [{"bench": "policy", "median_ms": 4.0},
                                         {"bench": "episode", "driver": "jit", "options": "graphs", "slices": 1,
                                          "collect_s": 2.0, "learn_s": 0.5, "buffer_rows": 20_000,
-                                         "episode_50k_s": 3.25}]}, open(q, "w"))
-    (r,) = te.episodes_of(str(q), "y")
-    assert (r["driver"], r["options"], r["episode_s"]) == ("jit", "graphs", 3.25)
+                                         "episode_50k_s": 9.0}]}, open(q, "w"))
+    (r,) = te.episodes_of(str(q), "y")  # its own number, not collect + learning rescaled (3.25)
+    assert (r["driver"], r["options"], r["episode_s"]) == ("jit", "graphs", 9.0)

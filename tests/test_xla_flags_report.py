@@ -85,3 +85,27 @@ def test_jit_driver_rows_have_no_policy_physics_split(tmp_path):
     rows = [line for line in md.splitlines() if line.startswith("| 1 |")]
     assert len(rows) == 2 and all("| jit | 1 | " in line and "| – | – |" in line for line in rows)
     assert "nan" not in md
+
+
+def test_drivers_compare_within_their_own_rows(tmp_path):
+    """With host and jit rows in each process: a jit row's ratio is to the command's first jit row, and the
+    drift sentence counts the host driver's default episodes only."""
+    d = tmp_path / "hj"
+    d.mkdir()
+    files = ["be_default.json", "be_graphs.json", "be_default_r2.json"]
+    json.dump([{"command": 1, "bench": "episode", "run": "x", "files": files}], open(d / "commands.json", "w"))
+    times = {"be_default.json": (4.0, 8.0), "be_graphs.json": (5.0, 6.0), "be_default_r2.json": (4.4, 8.8)}
+    for name, (host, jit) in times.items():
+        rows = [dict(agents=36, collect=c, steps=500, buffer_rows=50_000, collect_s=t - 1.0, learn_s=1.0,
+                     policy_s=float("nan") if c == "jit" else 2.0, env_s=float("nan") if c == "jit" else 1.0,
+                     train_steps_per_s=1000.0, slices=1) for c, t in (("host", host), ("jit", jit))]
+        json.dump({"info": {"device_kind": "Card X", "matmul_precision": "highest"}, "rows": rows}, open(d / name, "w"))
+        (d / (name[:-5] + ".flags")).write_text(xfr.GRAPHS + "\n" if "graphs" in name else "\n")
+    xfr.main(["--dir", str(d), "--out", str(tmp_path / "o")])
+    got = json.load(open(tmp_path / "o.json"))["rows"]
+    ratio = {(r["file"], r["driver"]): r["vs_first"] for r in got}
+    assert ratio[("be_graphs.json", "host")] == pytest.approx(5.0 / 4.0)
+    assert ratio[("be_graphs.json", "jit")] == pytest.approx(6.0 / 8.0)  # not 6.0 / 4.0 (the host default)
+    assert ratio[("be_default.json", "jit")] == 1.0
+    md = open(tmp_path / "o.md").read()
+    assert "took 4.00–4.40 s in the 2 processes" in md
