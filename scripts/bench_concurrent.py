@@ -136,6 +136,23 @@ def parse_config(text: str, ap) -> tuple[int, int]:
     return int(parts[0]), int(parts[1])
 
 
+def markdown(rows: list, info: dict, base) -> list:
+    """The results table (``base``: the one-process row the ratios are against, or None)."""
+    md = [f"# Programs at once on one card ({info['device']}, {info['task']}, precision {info['precision']})", "",
+          f"Each process: the sweep's trainer, host collection, {info['candidates']} candidates, {info['steps']} control "
+          f"steps, learning one epoch over {info['fill']}+ rows per agent; {info['repeats']} timed episodes after a "
+          "barrier. Medians per episode over processes and repeats; throughput = all agent-episodes / span.", "",
+          "| processes × agents | MPS | collect s | policy s | physics s | learn s | span s | agent-episodes/s | "
+          + (f"vs 1 × {base['agents_per_proc']} | " if base else "vs one process | ") + "200-episode estimate |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['procs']} × {r['agents_per_proc']} | {'yes' if r['mps'] else 'no'} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | "
+                  f"{r['env_s']:.2f} | {r['learn_s']:.2f} | {r['span_s']:.1f} | {r['agent_episodes_per_s']:.2f} | "
+                  + (f"{r['throughput_vs_1_proc']:.2f}× | " if "throughput_vs_1_proc" in r else "– | ")
+                  + f"{r['run_200_estimate_s'] / 60:.1f} min |")
+    return md
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--procs", type=int, nargs="+", default=[1, 3], help="process counts, each × --agents")
@@ -204,18 +221,7 @@ def main():
                 time=time.strftime("%Y-%m-%dT%H:%M:%S"))
     from _results import write_results
 
-    md = [f"# Programs at once on one card ({info['device']}, {args.task}, precision {args.precision})", "",
-          f"Each process: the sweep's trainer, host collection, {args.candidates} candidates, {args.steps} control "
-          f"steps, learning one epoch over {args.fill}+ rows per agent; {args.repeats} timed episodes after a "
-          "barrier. Medians per episode over processes and repeats; throughput = all agent-episodes / span.", "",
-          "| processes × agents | MPS | collect s | policy s | physics s | learn s | span s | agent-episodes/s | "
-          (f"vs 1 × {base['agents_per_proc']} | " if base else "vs one process | ") + "200-episode estimate |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        md.append(f"| {r['procs']} × {r['agents_per_proc']} | {'yes' if r['mps'] else 'no'} | {r['collect_s']:.2f} | {r['policy_s']:.2f} | "
-                  f"{r['env_s']:.2f} | {r['learn_s']:.2f} | {r['span_s']:.1f} | {r['agent_episodes_per_s']:.2f} | "
-                  + (f"{r['throughput_vs_1_proc']:.2f}× | " if "throughput_vs_1_proc" in r else "– | ")
-                  + f"{r['run_200_estimate_s'] / 60:.1f} min |")
+    md = markdown(rows, info, base)
     write_results(out, dict(info=info, rows=rows), md)
 
 
