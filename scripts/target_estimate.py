@@ -30,10 +30,10 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _results import write_results  # noqa: E402
+from xla_flags_report import episode_at_mean_buffer  # noqa: E402
 
 TARGET_S = 900.0
 EPISODES = 200
-MEAN_ROWS = 50_000
 BUDGET = "results/run_time_budget_tail3.json"
 #: the evaluation (36 models × 3 test disturbances × 30 trials, MJX) as measured on each card
 EVALUATIONS = {
@@ -55,14 +55,15 @@ def episodes_of(path: str, label: str) -> list:
     with open(path) as f:
         d = json.load(f)
     card = d["card"] if "card" in d else d["info"]["device_kind"]
+    # bench_episode: one dot precision per output, in its info; xla_flags_report: one per row
+    precision = d["info"]["matmul_precision"] if "info" in d else None
     out = []
     for r in d["rows"]:
         if r.get("bench", "episode") != "episode" or r.get("agents", 36) != 36:
             continue
-        episode = r["episode_50k_s"] if "episode_50k_s" in r else (
-            r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"])
+        episode = r["episode_50k_s"] if "episode_50k_s" in r else episode_at_mean_buffer(r)
         out.append(dict(source=path, label=label, card=card, driver=r.get("driver", r.get("collect", "host")),
-                        options=r.get("options", "default"), precision=r.get("precision", "highest"),
+                        options=r.get("options", "default"), precision=r.get("precision") or precision,
                         slices=r.get("slices", 1), collect_s=r["collect_s"],
                         learn_50k_s=episode - r["collect_s"], episode_s=episode))
     return out

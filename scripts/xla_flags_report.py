@@ -33,6 +33,12 @@ def _options(flags: str) -> str:
     return "graphs" + flags[len(GRAPHS):] if flags.startswith(GRAPHS) else (flags or "default")
 
 
+def episode_at_mean_buffer(r: dict) -> float:
+    """A bench_episode row's collection plus its learning scaled to the run's mean buffer (learning is linear in
+    the rows)."""
+    return r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"]
+
+
 def _s(x: float) -> str:
     """Seconds for the table; the jit driver has no policy/physics split (NaN): a dash."""
     return "–" if x != x else f"{x:.2f}"
@@ -81,7 +87,7 @@ def rows_of(directory: str) -> tuple[list, str, list]:
                         continue
                     rows.append(dict(base, median_ms=r["median_ms"], p99_ms=r["p99_ms"], cost=r["median_ms"]))
                 else:
-                    episode = r["collect_s"] + r["learn_s"] * MEAN_ROWS / r["buffer_rows"]
+                    episode = episode_at_mean_buffer(r)
                     rows.append(dict(base, driver=r.get("collect", "host"), slices=r.get("slices", 1), steps=r["steps"], buffer_rows=r["buffer_rows"],
                                      collect_s=r["collect_s"], policy_s=r["policy_s"], physics_s=r["env_s"],
                                      learn_s=r["learn_s"], ms_per_train_step=1e3 / r["train_steps_per_s"],

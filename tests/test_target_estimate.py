@@ -36,14 +36,15 @@ def test_estimate_arithmetic():
 
 
 def test_episode_rows_scale_learning_to_the_mean_buffer(tmp_path):
-    """A bench_episode output: 36-agent rows only, learning scaled from its buffer to 50,000 rows; a flags-report
-    output: its own episode_50k_s."""
+    """A bench_episode output: 36-agent rows only, learning scaled from its buffer to 50,000 rows, the precision from
+    its info; a flags-report output: its own episode_50k_s."""
     p = tmp_path / "be.json"
-    json.dump({"info": {"device_kind": "Card"}, "rows": [
+    json.dump({"info": {"device_kind": "Card", "matmul_precision": "BF16_BF16_F32_X6"}, "rows": [
         {"agents": 1, "collect": "host", "collect_s": 1.0, "learn_s": 0.1, "buffer_rows": 10_000},
         {"agents": 36, "collect": "host", "collect_s": 3.0, "learn_s": 0.2, "buffer_rows": 10_000}]}, open(p, "w"))
     (r,) = te.episodes_of(str(p), "x")
     assert r["episode_s"] == pytest.approx(3.0 + 1.0) and r["learn_50k_s"] == pytest.approx(1.0)
+    assert r["precision"] == "BF16_BF16_F32_X6"  # a bench_episode output's dots are named in its info
     q = tmp_path / "fr.json"
     json.dump({"card": "Card", "rows": [{"bench": "policy", "median_ms": 4.0},
                                         {"bench": "episode", "driver": "jit", "options": "graphs", "slices": 1,
