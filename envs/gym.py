@@ -17,6 +17,8 @@ observation (``prev_disturbance``), as in the paper.
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from typing import Any, Callable
 
 import gymnasium
@@ -28,6 +30,12 @@ from lira_jax import evaluate
 from envs import ENV_IDS, register_worm_envs  # noqa: F401  (re-exported)
 
 DISTURBANCE_KINDS = ("nominal", "zero", "brownian")
+
+
+def _close_renderer(ref) -> None:
+    env = ref()
+    if env is not None:
+        env.close()
 
 
 class WormGymEnv(gymnasium.Env):
@@ -116,6 +124,8 @@ class WormGymEnv(gymnasium.Env):
         if self._renderer is None:
             self._renderer = mujoco.Renderer(model, self.height, self.width)
             self._render_data = mujoco.MjData(model)
+            # freed at exit before MuJoCo's EGL teardown (atexit runs last-registered first)
+            atexit.register(_close_renderer, weakref.ref(self))
         # draw from a scratch MjData so that rendering cannot change the simulated trajectory
         if self._state is not None:
             self._render_data.qpos[:] = self._state.datas[0].qpos

@@ -35,6 +35,8 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
+from lira_jax import checks
+
 TASK_JOINTS = {"tail2": 6, "tail3": 7, "tail4": 8}
 N_HEAD_JOINTS = 4
 N_ROOT_OBS = 5
@@ -44,8 +46,7 @@ BACKENDS = ("mjx", "mujoco")
 
 
 def _check(cond: bool, field: str, given: Any, allowed: str) -> None:
-    if not cond:
-        raise ValueError(f"WormConfig.{field}: got {given!r}; allowed: {allowed}")
+    checks.require(cond, "WormConfig", field, given, allowed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -495,10 +496,7 @@ def _make_native(config: WormConfig, nthread: int | None) -> Env:
 
     mj_model, idx = build_model(config)
     if nthread is None:
-        # In training the physics alternates with the wait for the planner, and idle worker threads are
-        # slow to wake: 36 worms on the 16-core GPU machine took 3.1 ms per control step with 16 threads
-        # and 2.5 ms with 4 inside the sweep (1.3-2.9 ms back to back; results/collect_diagnosis_gpu.md);
-        # on the 2-core CPU machine one thread is the fastest after a pause (results/physics_gaps_cpu.md)
+        # the physics alternates with the wait for the planner and idle workers are slow to wake: few threads win
         cpus = os.cpu_count() or 1
         nthread = 1 if cpus < 4 else min(cpus // 4, 4)
     if not (isinstance(nthread, int) and nthread >= 1):
@@ -549,8 +547,7 @@ def _make_native(config: WormConfig, nthread: int | None) -> Env:
                               axis=1)
         qpos = np.empty((n, nq))
         qvel = np.empty((n, nv))
-        # mj_step releases the GIL; at least 4 worms (~0.4 ms of work) per task, or the thread handoff
-        # costs more than it saves; batches below 8 stay on this thread
+        # mj_step releases the GIL; at least 4 worms per task, or the handoff costs more than it saves
         workers = min(nthread, n // 4)
         if workers <= 1:
             _advance(datas, ctrl, qpos, qvel, 0, n)
@@ -618,7 +615,7 @@ def traveling_wave_gait(step, control_dt: float = 0.05, frequency: float = 2.0, 
     """Open-loop head action at control step ``step``: ``clip(A sin(2 pi f t + phase_lag * i), -1, 1)``
     for head joints i = 0..3 (t = step * control_dt). The phase grows towards the tail, so the
     bending wave runs from the tail towards the head; with the defaults the worm crawls forward at
-    about 0.13-0.23 m/s (docs/worm.md, scripts/gait_demo.py). Works with numpy or jax inputs."""
+    about 0.13-0.23 m/s (docs/worm.md). Works with numpy or jax inputs."""
     xp = np if isinstance(step, (int, float, np.ndarray, np.generic)) else _jnp()
     t = xp.asarray(step) * control_dt
     phase = 2 * np.pi * frequency * xp.asarray(t)[..., None] + phase_lag * xp.arange(N_HEAD_JOINTS)

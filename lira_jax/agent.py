@@ -12,7 +12,7 @@ All functions act on ONE agent; vmap them over agents (the training loop does).
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import flax.struct
 import jax
@@ -45,17 +45,18 @@ class Agent(NamedTuple):
 
 
 def make(lira_config: lira.LiRAConfig, mpc_config: mpc.AccelMPPIConfig = mpc.AccelMPPIConfig(),
-         rollout: str = "xla") -> Agent:
-    """``rollout``: how the planner's returns are computed — ``"xla"`` (``model.mean_rollout_return``, the
-    default), ``"pallas"`` (the same rollout fused into one GPU kernel, ``lira_jax.kernels``; experimental)
-    or ``"pallas-interpret"`` (that kernel through the Pallas interpreter, for tests on a CPU)."""
-    from lira_jax import kernels
-
-    if rollout not in kernels.ROLLOUTS:
-        raise ValueError(f"rollout={rollout!r} is invalid: allowed {kernels.ROLLOUTS}")
+         returns: Optional[Callable] = None) -> Agent:
+    """``returns(model, model_params, obs) -> returns_fn``: the planner's H-step returns of candidate action
+    sequences ([N, H, a] -> [N]); default: the mean rollout of the disturbance-marginalized model
+    (``model.mean_rollout_return``). A replacement must compute the same function (e.g. a fused kernel)."""
     learner = lira.learner(lira_config)
     planner = mpc.accel_mppi(mpc_config, lira_config.action_dim)
     model = learner.model
+    if returns is None:
+        def make_returns(model, model_params, obs):
+            return functools.partial(mean_rollout_return, model, model_params, obs, unroll=mpc_config.unroll)
+    else:
+        make_returns = returns
     lo, hi = mpc_config.action_low, mpc_config.action_high
 
     def init(key, hyper=None) -> AgentState:
@@ -64,12 +65,7 @@ def make(lira_config: lira.LiRAConfig, mpc_config: mpc.AccelMPPIConfig = mpc.Acc
     def act(params, hyper, planner_state, obs, key, explore) -> StepOut:
         """One control step from explicit pieces of the state (cheap to pass through jit each step)."""
         k_plan, k_noise, k_dist = jax.random.split(key, 3)
-        if rollout == "xla":
-            returns_fn = functools.partial(mean_rollout_return, model, params["model"], obs,
-                                           unroll=mpc_config.unroll)
-        else:
-            returns_fn = functools.partial(kernels.mean_rollout_return, model, params["model"], obs,
-                                           interpret=rollout == "pallas-interpret")
+        returns_fn = make_returns(model, params["model"], obs)
         plan, planner_state, info = planner.solve(planner_state, returns_fn, k_plan)
         noise = info.scale[0] * jax.random.normal(k_noise, plan[0].shape)
         action = jnp.clip(plan[0] + jnp.where(explore, noise, 0.0), lo, hi)

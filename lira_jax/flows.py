@@ -269,11 +269,9 @@ def _core_forward(x, sp: _Spline):
 def _core_inverse(y, sp: _Spline):
     xa, xb, w, ya, yb, lam, wb, wc, dca, dbc = _select(_bin_table(sp), sp.yk, y)
     y = _wclamp(y, ya, yb)
-    # The piece is chosen on the same number that enters it: testing ``y <= ya + dca`` instead can pass
-    # (ya + dca rounds up) with y - ya a few ulps above dca, and then den1 < 0 when wc is large -- a NaN
-    # log-det that stopped a -HRG run (results/paper1_cpu/nonfinite_no_hrg_ep158.json). Both distances are
-    # also clamped into their piece, so each denominator stays positive: at least the piece's length times
-    # min(wc, 1) on the left, min(wc, wb) on the right.
+    # The piece is chosen on the same number that enters it (``y <= ya + dca`` can pass with y - ya a few ulps
+    # above dca, then den1 < 0: a NaN log-det); both distances are clamped into their piece, so each
+    # denominator stays positive.
     a = y - ya
     left = a <= dca
     # left piece: a = y - y_k in [0, yc - y_k]; x = x_k + theta w

@@ -41,7 +41,7 @@ import numpy as np
 import optax
 
 from lira_jax import adversary as adv_lib
-from lira_jax import constraints
+from lira_jax import checks, constraints
 from lira_jax.model import WorldModel, gap_per_dim, log_prob_aware, log_prob_marginal, normalize_state
 from lira_jax.nn import common_mlp, masked_mean
 from lira_jax.optim import adaterm
@@ -123,10 +123,7 @@ class LiRAConfig:
     slack_max: Optional[float] = None
 
     def __post_init__(self):
-        def need(cond, field, allowed):
-            if not cond:
-                raise ValueError(
-                    f"LiRAConfig.{field}: got {getattr(self, field)!r}; allowed: {allowed}")
+        need = checks.fields(self)
 
         for f in ("obs_dim", "action_dim", "disturbance_dim", "reward_dim", "num_bins"):
             v = getattr(self, f)
@@ -392,7 +389,8 @@ def learner(config: LiRAConfig) -> Learner:
 
     def loss(params, hyper: LiRAHyper, batch: Batch, step=0):
         """The total loss of Alg. 1 and its metrics; ``step`` (the train step) only places the base points of
-        ``kl_samples="fresh"``."""
+        ``kl_samples="fresh"``. Rows outside ``batch.mask`` are zeroed first (:func:`valid_rows`)."""
+        batch = valid_rows(batch)
         mask = batch.mask
         learn_adv = hyper.learn_adversary > 0
         y = jnp.concatenate([batch.s_next, batch.r], axis=-1)
@@ -484,6 +482,17 @@ def learner(config: LiRAConfig) -> Learner:
                    constraint_terms=constraint_terms)
 
 
+def valid_rows(batch):
+    """``batch`` (any NamedTuple with a ``mask`` [N] field) with every other field zeroed outside the mask: a NaN or
+    inf in a masked row can then reach neither a loss, nor a gradient, nor the non-finite guard."""
+    keep = batch.mask != 0
+
+    def select(x):
+        return jnp.where(keep.reshape(keep.shape + (1,) * (jnp.ndim(x) - keep.ndim)), x, jnp.zeros_like(x))
+
+    return batch._replace(**{f: select(getattr(batch, f)) for f in batch._fields if f != "mask"})
+
+
 COUNTED_METRICS = ("nonfinite", "skipped")  # train_step's per-step indicators: an epoch sums them, not averages
 
 
@@ -507,9 +516,8 @@ def _unfused(pred):
     gradient and each new value, with the small leaves' updates inlined), and XLA duplicates cheap producers into
     every consumer's fusion: one ``where`` per parameter and optimizer-state leaf recomputed the whole chain once per
     leaf. A ``log`` (an expensive operation for XLA's fusion, on the CPU and the GPU) is not duplicated into
-    consumers that broadcast it, so the chain is computed once. Measured on the CPU (scripts/bench_guard_fusion.py,
-    Tail3 sizes): 219-222k -> 27-31k operations in the optimized HLO, compile 5.3-5.5x and steps 1.07-1.28x faster.
-    Exact: log(1) = 0 and log(0) = -inf."""
+    consumers that broadcast it, so the chain is computed once (a much smaller program that compiles several times
+    faster on a CPU). Exact: log(1) = 0 and log(0) = -inf."""
     return jnp.log(pred.astype(jnp.float32)) > -1.0
 
 

@@ -122,8 +122,8 @@ def gap_per_dim(model: WorldModel, y, loc, scale, raw):
 
     Both models factorize over the dimensions (diagonal Gaussian; the RNF's spline acts on each standardized
     dimension, conditioned on d), so this sums to the light-robust gap of eq:light_robust:
-    ``gap_per_dim(...).sum(-1) == log_prob_aware(...) - log_prob_marginal(...)``. Used to see which parts of
-    the state the gap comes from (``scripts/gap_decomposition.py``).
+    ``gap_per_dim(...).sum(-1) == log_prob_aware(...) - log_prob_marginal(...)``. It shows which parts of
+    the state the gap comes from.
     """
     e, ld = flows.transform((y - loc) / scale, raw, kind=model.spline_kind, num_bins=model.num_bins,
                             bound=model.bound, alpha=model.transformability, inverse=True)

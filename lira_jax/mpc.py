@@ -33,6 +33,8 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.stats import norm
 
+from lira_jax import checks
+
 Array = jax.Array
 ReturnsFn = Callable[[Array], Array]  # [N, H, m] -> [N]
 
@@ -80,8 +82,7 @@ class AccelMPPIConfig:
         for reward scales where β = 1 makes the weights one-hot, spec §4).
       unroll: compile ``solve`` with the full budget of K iterations (and the agent's H-step model
         rollout) as straight-line code instead of XLA loops. The same arithmetic; on a GPU, where one
-        control step is bound by kernel-launch latency, fewer launches and loop round trips
-        (results/bench_policy_gpu.md). Longer compiles.
+        control step is bound by kernel-launch latency, fewer launches and loop round trips. Longer compiles.
     """
 
     horizon: int = 12
@@ -108,9 +109,10 @@ class AccelMPPIConfig:
     unroll: bool = False
 
     def __post_init__(self):
+        need = checks.fields(self)
+
         def fail(name, allowed):
-            raise ValueError(
-                f"AccelMPPIConfig.{name}={getattr(self, name)!r} is invalid: allowed {allowed}")
+            need(False, name, allowed)
 
         for name in ("horizon", "num_candidates", "iterations"):
             v = getattr(self, name)

@@ -26,7 +26,6 @@ Everything is a pure function of explicit parameters; :func:`make` returns a :cl
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable, NamedTuple, Optional
 
@@ -34,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.stats import norm
 
+from lira_jax import checks
 from lira_jax.nn import common_mlp, masked_mean, squareplus
 
 sg = jax.lax.stop_gradient
@@ -123,12 +123,6 @@ def q_elbo(log_px_z, log_w, d_q, q: float = 0.95, bound: str = "practical", log_
 # --------------------------------------------------------------------------------------------------
 # Configuration and the model
 # --------------------------------------------------------------------------------------------------
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass(frozen=True)
@@ -161,19 +155,17 @@ class QVAEConfig:
     input_scale: tuple = ()
 
     def __post_init__(self):
-        def need(cond, field, allowed):
-            if not cond:
-                raise ValueError(f"QVAEConfig.{field}: got {getattr(self, field)!r}; allowed: {allowed}")
+        need = checks.fields(self)
 
         for f in ("obs_dim", "latent_dim", "num_samples"):
-            need(_is_int(getattr(self, f)) and getattr(self, f) >= 1, f, "an integer >= 1")
-        need(_finite(self.q) and 0.0 < self.q <= 1.0, "q", "a number in (0, 1] (1 = ordinary VAE)")
+            need(checks.is_int(getattr(self, f)) and getattr(self, f) >= 1, f, "an integer >= 1")
+        need(checks.is_real(self.q) and 0.0 < self.q <= 1.0, "q", "a number in (0, 1] (1 = ordinary VAE)")
         need(self.bound in BOUNDS, "bound", BOUNDS)
-        need(_finite(self.log_w_clip) and self.log_w_clip > 0, "log_w_clip", "a finite number > 0")
-        need(_finite(self.min_scale) and self.min_scale > 0, "min_scale", "a finite number > 0")
+        need(checks.is_real(self.log_w_clip) and self.log_w_clip > 0, "log_w_clip", "a finite number > 0")
+        need(checks.is_real(self.min_scale) and self.min_scale > 0, "min_scale", "a finite number > 0")
         for f in ("input_shift", "input_scale"):
             v = getattr(self, f)
-            need(isinstance(v, tuple) and (len(v) == 0 or len(v) == self.obs_dim) and all(_finite(x) for x in v),
+            need(isinstance(v, tuple) and (len(v) == 0 or len(v) == self.obs_dim) and all(checks.is_real(x) for x in v),
                  f, f"an empty tuple or a tuple of {self.obs_dim} finite numbers")
         need(all(x > 0 for x in self.input_scale), "input_scale", "positive numbers")
         need(not self.input_shift or self.input_scale, "input_shift", "empty unless input_scale is given")

@@ -13,21 +13,16 @@ import json
 import os
 import sys
 from collections import defaultdict
+from typing import Optional
 
 import numpy as np
 from scipy import stats as sstats
 
-from lira_jax import statistics
+from lira_jax import runio, statistics
 
-CURVES = (("score", "score (return)"), ("gap", "ln p(·|d) − ln p(·)"), ("lambda", "λ"),
-          ("dscale", "disturbance scale (std of d)"))
+CURVES = (("score", "training score"), ("gap", "light-robust gap"), ("lambda", "λ"),
+          ("dscale", "disturbance scale"))
 ORDER = ("nominal", "full", "proposal", "proposal_state", "no_lira", "no_rnf", "no_hrg", "no_mmb")
-
-
-def _read_jsonl(path):
-    from lira_jax.train import read_jsonl
-
-    return read_jsonl(path)
 
 
 def group_dirs(run_dir: str):
@@ -46,9 +41,13 @@ def groups(run_dir: str):
         ep = os.path.join(root, "eval.json")
         ev = None
         if os.path.exists(ep):
-            with open(ep) as f:
-                ev = json.load(f)
-        yield root, _read_jsonl(os.path.join(root, "metrics.jsonl")), ev
+            try:
+                with open(ep) as f:
+                    ev = json.load(f)
+            except ValueError as e:
+                raise ValueError(f"{ep}: eval.json is damaged ({e}); python -m lira_jax.sweep ... --resume on the run "
+                                 "tests the models again") from None
+        yield root, runio.read_jsonl(os.path.join(root, "metrics.jsonl")), ev
 
 
 def load(run_dir: str):
@@ -65,12 +64,10 @@ def load(run_dir: str):
 def variant_evals(run_dir: str) -> dict:
     """``{file name: [eval records]}`` of the tests with a changed planner (``eval_planner-*.json`` in the group
     directories below ``run_dir``), by file name in sorted order; each record holds its ``planner_overrides``."""
-    from lira_jax.sweep import EVAL_VARIANT_PREFIX
-
     out = defaultdict(list)
     for root in group_dirs(run_dir):
         for name in sorted(os.listdir(root)):
-            if name.startswith(EVAL_VARIANT_PREFIX) and name.endswith(".json"):
+            if name.startswith(runio.EVAL_VARIANT_PREFIX) and name.endswith(".json"):
                 with open(os.path.join(root, name)) as f:
                     out[name].append(json.load(f))
     return dict(sorted(out.items()))
@@ -106,6 +103,7 @@ def curves(rows):
             mean, half = [], []
             for e in episodes:
                 v = np.array([row[key] for row in eps[e].values() if key in row], float)
+                v = v[np.isfinite(v)]  # a missing value (an episode without an applied train step) is left out
                 mean.append(v.mean() if v.size else np.nan)
                 half.append(sstats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size) if v.size > 1
                             else np.nan)
@@ -137,22 +135,62 @@ def _plt():
     return plt
 
 
-def plot_curves(cur, run_dir):
+#: each curve's y label (with its unit) and the range the quantity lives in (bands are clipped to it)
+AXES = {"score": ("return: head-tip advance (cm)", (None, None)),  # r = 100 (x' − x), x in m
+        "gap": ("ln p(y|d) − ln p(y) (nats)", (None, None)),
+        "lambda": ("λ", (0.0, 1.0)),
+        "dscale": ("std of d (1 = max tail torque)", (0.0, None))}
+#: below this many seeds a condition's curves show each seed as a thin line instead of a 95 % band
+MIN_SEEDS_FOR_BAND = 3
+
+
+def _seed_curves(rows, key):
+    """{condition: {seed: (episodes, values)}} of one metric (a diverged seed up to its first bad episode)."""
+    bad = nonfinite_seeds(rows)
+    out = defaultdict(lambda: defaultdict(list))
+    for r in sorted(rows, key=lambda r: r["episode"]):
+        if key in r and np.isfinite(r[key]) and r["episode"] < bad.get(r["condition"], {}).get(r["seed"], np.inf):
+            out[r["condition"]][r["seed"]].append((r["episode"], r[key]))
+    return {c: {sd: tuple(np.array(v) for v in zip(*pts)) for sd, pts in seeds.items()} for c, seeds in out.items()}
+
+
+def curve_figure(cur, key: str, rows=None, title: str = ""):
+    """One learning-curve figure: per condition the mean over seeds with its 95 % band clipped to the quantity's
+    range (``AXES``), or, with fewer than ``MIN_SEEDS_FOR_BAND`` seeds, each seed as a thin line."""
+    plt = _plt()
+    name = dict(CURVES)[key]
+    label, (lo, hi) = AXES[key]
+    seeds = _seed_curves(rows, key) if rows is not None else {}
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    for i, c in enumerate(sorted_conditions(cur)):
+        x, m, h = cur[c][key]
+        n = len(seeds.get(c, {}))
+        ax.plot(x, m, color=f"C{i}", label=f"{c} (mean of {n} seed{'s' if n != 1 else ''})" if n else c)
+        if 0 < n < MIN_SEEDS_FOR_BAND:
+            for sx, sv in seeds[c].values():
+                ax.plot(sx, sv, color=f"C{i}", lw=0.6, alpha=0.5)
+        else:
+            ax.fill_between(x, np.clip(m - h, lo, hi), np.clip(m + h, lo, hi), color=f"C{i}", alpha=0.25)
+    if key == "gap":
+        ax.axhline(1.5, color="k", lw=0.8, ls="--", label="ρ = 1.5")
+    bottom, top = ax.get_ylim()
+    pad = 0.03 * ((top if hi is None else hi) - (bottom if lo is None else lo))
+    ax.set_ylim(bottom if lo is None else lo - pad, top if hi is None else hi + pad)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(label, fontsize=9)
+    ax.set_title(f"{title}: {name}" if title else name, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_curves(cur, run_dir, rows=None, title: str = ""):
+    """``learn_{score,gap,lambda,dscale}.png`` (:func:`curve_figure`); returns their paths."""
     plt = _plt()
     paths = []
-    for key, label in CURVES:
-        fig, ax = plt.subplots(figsize=(6.0, 3.6))
-        for c in sorted_conditions(cur):
-            x, m, h = cur[c][key]
-            ax.plot(x, m, label=c)
-            ax.fill_between(x, m - h, m + h, alpha=0.25)
-        if key == "gap":
-            ax.axhline(1.5, color="k", lw=0.8, ls="--", label="ρ = 1.5")
-        ax.set_xlabel("episode")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
+    for key, _ in CURVES:
+        fig = curve_figure(cur, key, rows, title)
         path = os.path.join(run_dir, f"learn_{key}.png")
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -160,7 +198,13 @@ def plot_curves(cur, run_dir):
     return paths
 
 
-def plot_test(summary, run_dir):
+#: with at least this many models per condition the test figure draws box plots, else the models as points
+MIN_MODELS_FOR_BOX = 5
+
+
+def test_figure(summary, title: str = ""):
+    """Each model's IQM test return per test disturbance, grouped by condition, as points (and box plots from
+    ``MIN_MODELS_FOR_BOX`` models), with the condition's robust mean (eq:metric's statistic) as a bar."""
     plt = _plt()
     conds = sorted_conditions(summary["iqm"])
     names = list(next(iter(summary["iqm"].values())))
@@ -170,19 +214,32 @@ def plot_test(summary, run_dir):
         for j, n in enumerate(names):
             vals = np.asarray(summary["iqm"][c][n])
             xpos = j + (i - (len(conds) - 1) / 2) * width
-            ax.boxplot(vals, positions=[xpos], widths=width * 0.8, patch_artist=True,
-                       boxprops=dict(facecolor=f"C{i}", alpha=0.5), medianprops=dict(color="k"),
-                       manage_ticks=False)
-            ax.scatter(np.full(vals.shape, xpos), vals, s=8, color=f"C{i}", zorder=3,
-                       label=c if j == 0 else None)
+            if vals.size >= MIN_MODELS_FOR_BOX:
+                ax.boxplot(vals, positions=[xpos], widths=width * 0.8, patch_artist=True,
+                           boxprops=dict(facecolor=f"C{i}", alpha=0.5), medianprops=dict(color="k"),
+                           manage_ticks=False)
+            mean = summary["stats"][c][n][0]
+            if np.isfinite(mean):
+                ax.hlines(mean, xpos - width * 0.4, xpos + width * 0.4, color=f"C{i}", lw=2)
+            ax.scatter(np.full(vals.shape, xpos), vals, s=10, color=f"C{i}", zorder=3,
+                       label=f"{c} ({vals.size} model{'s' if vals.size != 1 else ''})" if j == 0 else None)
     ax.set_xticks(range(len(names)), names)
-    ax.set_ylabel("IQM return per model")
+    ax.set_xlabel("test disturbance")
+    ax.set_ylabel("IQM test return per model (bar: robust mean)", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
+    return fig
+
+
+def plot_test(summary, run_dir, title: str = ""):
+    """``test_performance.png`` (:func:`test_figure`); returns its path."""
+    fig = test_figure(summary, title)
     path = os.path.join(run_dir, "test_performance.png")
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _plt().close(fig)
     return path
 
 
@@ -197,15 +254,35 @@ def _fmt(mean, half, digits=None):
 
 
 NONFINITE_KEYS = ("loss", "lambda", "gap", "dscale", "score")
+#: the episode means of the train steps: missing (NaN) by design in an episode whose every step was skipped
+LEARNING_KEYS = ("loss", "lambda", "gap")
+
+
+def _diverged(r) -> bool:
+    """A non-finite collection metric, or a non-finite learning metric of an episode that applied train steps."""
+    applied = r.get("train_steps", 1) > 0
+    return any(k in r and not np.isfinite(r[k]) and (applied or k not in LEARNING_KEYS) for k in NONFINITE_KEYS)
 
 
 def nonfinite_seeds(rows):
-    """{condition: {seed: first episode with a non-finite training metric}} (a diverged run; empty if none)."""
+    """{condition: {seed: first episode with a non-finite training metric}} (a diverged run; empty if none). An
+    episode whose every train step was skipped has missing learning metrics (NaN), which is not divergence."""
     out = defaultdict(dict)
     for r in sorted(rows, key=lambda r: r["episode"]):
-        if any(k in r and not np.isfinite(r[k]) for k in NONFINITE_KEYS) and r["seed"] not in out[r["condition"]]:
+        if _diverged(r) and r["seed"] not in out[r["condition"]]:
             out[r["condition"]][r["seed"]] = r["episode"]
     return dict(out)
+
+
+def skipped_steps(rows):
+    """{condition: {seed: [(episode, skipped steps, non-finite steps), ...]}} of the episodes in which train steps
+    had a non-finite gradient or update (skipped by default, ``LiRAConfig.skip_nonfinite``); empty if none."""
+    out = defaultdict(lambda: defaultdict(list))
+    for r in sorted(rows, key=lambda r: r["episode"]):
+        sk, nf = r.get("skipped_steps", 0), r.get("nonfinite_steps", 0)
+        if sk or nf:
+            out[r["condition"]][r["seed"]].append((r["episode"], int(sk), int(nf)))
+    return {c: dict(v) for c, v in out.items()}
 
 
 def lambda_table(rows, frac: float = 0.1):
@@ -222,8 +299,9 @@ def lambda_table(rows, frac: float = 0.1):
         for v in seeds.values():
             v = sorted(v)
             k = max(1, int(round(frac * len(v))))
-            finals.append(np.mean([x for _, x in v[-k:]]))
-        ok = [x for x, sd in zip(finals, seeds) if sd not in bad.get(c, {})]  # a NaN λ marks its seed bad
+            present = [x for _, x in v[-k:] if np.isfinite(x)]  # missing: an episode without an applied train step
+            finals.append(np.mean(present) if present else float("nan"))
+        ok = [x for x, sd in zip(finals, seeds) if sd not in bad.get(c, {}) and np.isfinite(x)]
         mean, half = statistics.robust_mean_ci(ok) if ok else (float("nan"), float("nan"))
         out[c] = {"mean": mean, "half_width": half,
                   "std": float(np.std(ok, ddof=1)) if len(ok) > 1 else 0.0 if ok else float("nan"),
@@ -245,15 +323,35 @@ def test_table(summ) -> list:
     return lines
 
 
-def write_summary(run_dir: str) -> str:
+def run_title(run_dir: str, task: str) -> str:
+    """``task, preset P`` from the ``sweep.json`` beside or above ``run_dir`` (its sweep's output folder), or below it
+    (merged folders); ``task`` alone when there is none or they disagree."""
+    here = os.path.abspath(run_dir)
+    found = [os.path.join(d, "sweep.json") for d in (here, os.path.dirname(here))]
+    found = [f for f in found if os.path.exists(f)] or sorted(
+        os.path.join(r, "sweep.json") for r, _, files in os.walk(here) if "sweep.json" in files)
+    presets = set()
+    for f in found:
+        try:
+            with open(f) as fh:
+                presets.add(json.load(fh).get("preset"))
+        except (OSError, ValueError):
+            continue
+    return f"{task}, preset {presets.pop()}" if len(presets) == 1 and None not in presets else task
+
+
+def write_summary(run_dir: str, title: Optional[str] = None) -> str:
+    """``summary.md`` (tables) and the figures of the task folder ``run_dir``; ``title`` names the task and preset
+    (default: :func:`run_title`). Returns the summary's path."""
     rows, evals = load(run_dir)
     if not rows:
         raise FileNotFoundError(f"{run_dir}: no metrics.jsonl below this directory")
     task = rows[0].get("task", os.path.basename(os.path.normpath(run_dir)))
+    title = title or run_title(run_dir, task)
     cur = curves(rows)
-    figs = plot_curves(cur, run_dir)
+    figs = plot_curves(cur, run_dir, rows, title)
     summ = eval_summary(evals)
-    lines = [f"# {task}: LiRA sweep summary", ""]
+    lines = [f"# {title}: LiRA sweep summary", ""]
     conds = sorted_conditions(cur)
     n_seeds = {c: len({r['seed'] for r in rows if r['condition'] == c}) for c in conds}
     n_ep = {c: max(r["episode"] for r in rows if r["condition"] == c) for c in conds}
@@ -265,6 +363,18 @@ def write_summary(run_dir: str) -> str:
         lines.append(f"| {c} | {n_seeds[c]} | {last} | {_fmt(m[-1], h[-1], digits=1)} | "
                      f"{cur[c]['lambda'][1][-1]:.3f} | {cur[c]['gap'][1][-1]:.2f} |")
     lines.append("")
+    skipped = skipped_steps(rows)
+    if skipped:
+        lines += ["**Skipped train steps** (a non-finite gradient or update; such a step is not applied, and an "
+                  "episode whose every step was skipped has no learning metrics, left out of the curves):", ""]
+        for c in sorted_conditions(skipped):
+            for sd, eps in sorted(skipped[c].items()):
+                total = sum(x[1] for x in eps)
+                shown = ", ".join(str(x[0]) for x in eps[:12]) + (", …" if len(eps) > 12 else "")
+                lines.append(f"- {c} seed {sd}: {total} skipped step{'s' if total != 1 else ''} "
+                             f"({sum(x[2] for x in eps)} non-finite) in {len(eps)} episode{'s' if len(eps) != 1 else ''}: "
+                             f"{shown}")
+        lines.append("")
     bad = nonfinite_seeds(rows)
     if bad:
         lines += ["**Diverged training** (a non-finite loss, λ, gap, disturbance scale or score; the seed is left "
@@ -278,7 +388,7 @@ def write_summary(run_dir: str) -> str:
                   "outliers, mean ± 95 % CI. The metric is eq:metric.", ""]
         lines += test_table(summ)
         lines.append("")
-        lines.append(f"![test performance]({os.path.basename(plot_test(summ, run_dir))})")
+        lines.append(f"![test performance]({os.path.basename(plot_test(summ, run_dir, title))})")
         lines.append("")
     variants = {}
     for name, recs in variant_evals(run_dir).items():
@@ -318,12 +428,10 @@ def write_summary(run_dir: str) -> str:
         lines.append(f"Per episode: collection {np.median(coll):.2f} s{split}, learning {np.median(learn):.2f} s "
                      f"(medians); last episode learning {learn[-1]:.2f} s.")
         lines.append("")
-    from lira_jax.train import write_json_atomic, write_text_atomic
-
     path = os.path.join(run_dir, "summary.md")
-    write_text_atomic(path, "\n".join(lines))
+    runio.write_text_atomic(path, "\n".join(lines))
     if summ is not None or variants:
-        write_json_atomic(os.path.join(run_dir, "summary.json"),
+        runio.write_json_atomic(os.path.join(run_dir, "summary.json"),
                           {"eval": summ, "lambda": lam, **({"eval_variants": variants} if variants else {})})
     return path
 
@@ -337,7 +445,7 @@ def main(argv=None):
         raise SystemExit(2)
     try:
         print(write_summary(args.run_dir))
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         raise SystemExit(2)
 

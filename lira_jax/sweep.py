@@ -4,17 +4,14 @@ Conditions that differ only in numbers (nominal, full, proposal, no_lira, no_mmb
 form one *group* trained as a single vmapped, jit-compiled program; the structural ablations (no_rnf,
 no_hrg, proposal_state) form groups of their own. Layout of ``--out``::
 
-    OUT/sweep.json                     the resolved settings of the last invocation
+    OUT/sweep.json                     the settings of the run (SweepConfig)
     OUT/<task>/<group>/metrics.jsonl   one line per agent and episode (written as it goes)
     OUT/<task>/<group>/checkpoints/    orbax checkpoints (resume with --resume)
+    OUT/<task>/<group>/invocations.jsonl  one line per command that trained the group (wall time, host)
     OUT/<task>/<group>/eval.json       test returns of every model (3 disturbances x trials)
     OUT/<task>/<group>/eval_planner-FIELD-VALUE.json
-                                       the same test with planner fields changed (--eval-planner; an
-                                       experiment beside the paper's test, never instead of it)
+                                       the same test with planner fields changed (--eval-planner)
     OUT/<task>/summary.md, *.png       tables and figures (python -m lira_jax.report OUT/<task>)
-
-Presets: ``smoke`` (seconds; CI), ``quick`` (the default; minutes on a 2-core CPU), ``paper`` (the full
-protocol: 200 episodes of 500 steps, 1024 candidates, 30 test trials, 12 seeds).
 """
 from __future__ import annotations
 
@@ -22,13 +19,21 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import sys
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Optional
+
+from lira_jax import checks, runio
 
 TASKS = ("tail2", "tail3", "tail4")
 BACKENDS = ("auto", "mujoco", "mjx")
+
+#: jax_default_matmul_precision values of --matmul-precision: the coarse levels and two dot algorithms that split
+#: each float32 operand into bfloat16 (×6 products) or TF32 (×3) parts and so keep float32 accuracy on tensor cores.
+MATMUL_PRECISIONS = ("default", "high", "highest", "BF16_BF16_F32_X6", "TF32_TF32_F32_X3")
 
 
 @dataclass(frozen=True)
@@ -43,6 +48,10 @@ class Preset:
     replay_chunk: int = 32
     horizon: int = 12
     checkpoint_every: int = 1
+
+    def describe(self) -> str:
+        return (f"{self.seeds} seeds, {self.episodes} episodes of {self.episode_length} steps, "
+                f"{self.num_candidates} candidates × {self.iterations} iterations, {self.eval_trials} test trials")
 
 
 PRESETS = {
@@ -59,186 +68,111 @@ PRESETS = {
 
 
 class UsageError(ValueError):
-    pass
-
-
-#: jax_default_matmul_precision values of --matmul-precision: the coarse levels and two dot algorithms (presets of
-#: jax.lax.DotAlgorithmPreset) that split each float32 operand into bfloat16 (×6 products) or TF32 (×3) parts and so
-#: keep float32 accuracy while running on tensor cores.
-MATMUL_PRECISIONS = ("default", "high", "highest", "BF16_BF16_F32_X6", "TF32_TF32_F32_X3")
+    """A bad argument (exit code 2, before anything is written or compiled)."""
 
 
 class DeviceError(ValueError):
     """More devices requested than visible."""
 
 
-def parse_args(argv=None):
-    from lira_jax.kernels import ROLLOUTS
-    from lira_jax.lira import CONDITIONS
-    from lira_jax.train import HOST_WAITS
-
-    p = argparse.ArgumentParser(
-        prog="python -m lira_jax.sweep",
-        description="Train, evaluate and report LiRA on the worm tasks (all seeds of a condition in one program).")
-    p.add_argument("--task", default="tail3", help=f"one of {', '.join(TASKS)} or 'all' (default tail3)")
-    p.add_argument("--conditions", default="nominal,full,proposal",
-                   help=f"comma-separated, from: {', '.join(CONDITIONS)} (default nominal,full,proposal)")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per condition (default: the preset's)")
-    p.add_argument("--preset", default="quick", help=f"one of {', '.join(PRESETS)} (default quick)")
-    p.add_argument("--episodes", type=int, default=None, help="training episodes (default: the preset's)")
-    p.add_argument("--out", default="runs/sweep", help="output directory (default runs/sweep)")
-    p.add_argument("--resume", action="store_true", help="continue the runs found in --out")
-    p.add_argument("--backend", default="auto",
-                   help="training collection: 'mujoco' (native MuJoCo from the host), 'mjx' (one jitted "
-                        "episode with MJX), or 'auto' (mujoco; see results/bench_env.md)")
-    p.add_argument("--eval-backend", default="auto",
-                   help="evaluation: 'mujoco', 'mjx', or 'auto' (mjx on GPU, mujoco on CPU)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="worker threads of the native-MuJoCo physics (default: a quarter of the CPU count, 1 to 4); "
-                        "does not change any result")
-    p.add_argument("--host-wait", default="block", choices=HOST_WAITS,
-                   help="how the native-MuJoCo driver waits for each action: 'block' (sleep in device_get), "
-                        "'spin' (poll, so the physics starts sooner), 'auto' (spin on accelerators); does not "
-                        "change any result")
-    p.add_argument("--replay-unroll", type=int, default=1,
-                   help="minibatch steps per iteration of the replay's compiled loop (lax.scan unroll, default 1): "
-                        "the same steps in the same order, a larger program, equal up to float32 rounding (not "
-                        "bitwise); recorded in the checkpoint fingerprint")
-    p.add_argument("--host-slices", type=int, default=1,
-                   help="native-MuJoCo driver: cut each group's agents into N equal slices whose control steps "
-                        "alternate, so that one slice's physics runs on the host while the device plans the "
-                        "next slice's actions (default 1; N must divide --seeds; runs on one device, the first "
-                        "with --devices all); the same computations, "
-                        "recorded in the checkpoint fingerprint (a GPU may round batches of another size "
-                        "differently)")
-    p.add_argument("--eval-trials", type=int, default=None, help="test trials per disturbance (default: preset)")
-    p.add_argument("--checkpoint-every", type=int, default=None, help="episodes between checkpoints")
-    p.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
-    p.add_argument("--seed-offset", type=int, default=0,
-                   help="first seed index (default 0): seeds are offset … offset+seeds-1; give each host of a "
-                        "multi-host job its own range and merge with python -m lira_jax.report")
-    p.add_argument("--devices", default="all",
-                   help="'all' (default) or N: shard the agents of a group over that many local devices "
-                        "(the largest number that divides the group's agent count is used)")
-    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
-                   help="jax_default_matmul_precision (default highest: full float32, also on GPUs); "
-                        "BF16_BF16_F32_X6 (any platform) and TF32_TF32_F32_X3 (GPU only) are dot algorithms that "
-                        "reach float32 accuracy on GPU tensor cores; default/high allow TF32 on GPUs")
-    p.add_argument("--rollout", default="xla", choices=ROLLOUTS,
-                   help="the planner's model rollout: 'xla' (default), 'pallas' (one fused GPU kernel per planner "
-                        "iteration, lira_jax.kernels; experimental, GPU only), 'pallas-interpret' (that kernel "
-                        "through the Pallas interpreter: slow, for checks on a CPU)")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
-                   help="override a LiRAConfig field for every condition, e.g. --set rho=1.0 or, for the paper's "
-                        "lower bound of rho, --conditions nominal --set lam=0.0 (repeatable; values: numbers, inf, "
-                        "none, true/false, or text; recorded in sweep.json and the checkpoint fingerprint)")
-    p.add_argument("--no-normalize", action="store_true",
-                   help="feed raw states to the networks (the paper; default: fixed per-dimension data "
-                        "statistics normalize inputs and outputs, docs/deviations.md)")
-    p.add_argument("--time-limit", type=float, default=None,
-                   help="stop (after checkpointing) once this many seconds have passed; exit code 3; "
-                        "continue with --resume")
-    p.add_argument("--eval-reserve", type=float, default=0.0,
-                   help="with --time-limit: evaluate only if at least this many seconds are left when training "
-                        "ends, else stop with exit code 3 and evaluate on --resume (default 0)")
-    p.add_argument("--tensorboard", action="store_true",
-                   help="also write TensorBoard scalars to OUT/<task>/<group>/tensorboard (needs tensorboardX: "
-                        "pip install 'lira_jax[tensorboard]')")
-    p.add_argument("--eval-planner", action="append", default=[], metavar="FIELD=VALUE",
-                   help="test with an AccelMPPIConfig field changed (repeatable), e.g. warm_start_ratio=1.0: the "
-                        "paper's test protocol (same disturbances, trials, keys) with that planner, written to "
-                        "<group>/eval_planner-FIELD-VALUE.json beside eval.json and reported in its own table of "
-                        "summary.md; the trained models and their checkpoints are unchanged (use with --resume on a "
-                        "trained run, also on an evaluation-only copy)")
-    p.add_argument("--no-eval", action="store_true", help="train only")
-    p.add_argument("--no-report", action="store_true", help="do not write summary.md / figures")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    args = p.parse_args(argv)
-    try:
-        validate(args)
-    except UsageError as e:
-        p.print_usage(sys.stderr)
-        print(f"{p.prog}: error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    return args
+# --------------------------------------------------------------------------------------------------
+# The settings of a sweep, built once from the arguments
+# --------------------------------------------------------------------------------------------------
+#: keys an older sweep.json may hold for options the sweep no longer has, with the values it behaves as now
+#: (None: any value; those changed only the speed)
+RETIRED_KEYS = {"eval_backend": None, "threads": None, "host_wait": None, "rollout": "xla", "replay_unroll": 1,
+                "host_slices": 1}
 
 
-def validate(args) -> None:
-    """Check every argument before anything is imported or compiled (UsageError → exit code 2)."""
-    from lira_jax.lira import CONDITIONS
+@dataclass(frozen=True)
+class SweepConfig:
+    """Everything a sweep's programs depend on (written to ``OUT/sweep.json``), checked when built."""
 
-    if args.task != "all" and args.task not in TASKS:
-        raise UsageError(f"--task {args.task!r}: allowed {', '.join(TASKS)} or all")
-    conds = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    if not conds:
-        raise UsageError("--conditions: give at least one condition")
-    bad = [c for c in conds if c not in CONDITIONS]
-    if bad:
-        raise UsageError(f"--conditions: unknown {', '.join(bad)}; allowed: {', '.join(CONDITIONS)}")
-    if len(set(conds)) != len(conds):
-        raise UsageError(f"--conditions: duplicates in {args.conditions!r}")
-    args.conditions = conds
-    args.overrides = parse_overrides(args.overrides, conds)
-    if args.preset not in PRESETS:
-        raise UsageError(f"--preset {args.preset!r}: allowed {', '.join(PRESETS)}")
-    args.eval_planner = parse_eval_planner(args.eval_planner, PRESETS[args.preset])
-    if args.eval_planner and args.no_eval:
-        raise UsageError("--eval-planner with --no-eval: --eval-planner changes the test, which --no-eval skips")
-    for name in ("seeds", "episodes", "eval_trials", "checkpoint_every", "threads", "replay_unroll",
-                 "host_slices"):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            raise UsageError(f"--{name.replace('_', '-')} {v}: must be an integer >= 1")
-    if args.devices != "all" and not (args.devices.isdigit() and int(args.devices) >= 1):
-        raise UsageError(f"--devices {args.devices!r}: 'all' or an integer >= 1")
-    if args.tensorboard:
-        import importlib.util
+    preset: str = "quick"
+    settings: Preset = PRESETS["quick"]
+    tasks: tuple = ("tail3",)
+    conditions: tuple = ("nominal", "full", "proposal")
+    seed: int = 0
+    seed_offset: int = 0
+    backend: str = "auto"  # training collection: mujoco (host driver) or mjx (one program per episode)
+    out: str = "runs/sweep"
+    matmul_precision: str = "highest"
+    normalize: bool = True
+    devices: Optional[int] = None  # None: every local device
+    tensorboard: bool = False
+    eval_reserve: float = 0.0
+    lira_overrides: dict = field(default_factory=dict)  # --set, checked against LiRAConfig
+    eval_planner: dict = field(default_factory=dict)  # --eval-planner: a test variant, not part of the run
 
-        if importlib.util.find_spec("tensorboardX") is None:
-            raise UsageError("--tensorboard needs the tensorboardX package: pip install 'lira_jax[tensorboard]'")
-    if args.time_limit is not None and args.time_limit <= 0:
-        raise UsageError(f"--time-limit {args.time_limit}: must be > 0 seconds")
-    if not args.eval_reserve >= 0:
-        raise UsageError(f"--eval-reserve {args.eval_reserve}: must be >= 0 seconds")
-    if args.seed_offset < 0:
-        raise UsageError(f"--seed-offset {args.seed_offset}: must be >= 0")
-    if args.seed < 0:
-        raise UsageError(f"--seed {args.seed}: must be >= 0")
-    if args.matmul_precision.startswith("TF32"):
+    def __post_init__(self):
+        from lira_jax.lira import CONDITIONS
+
+        need = checks.fields(self)
+        need(self.preset in PRESETS, "preset", ", ".join(PRESETS))
+        need(isinstance(self.settings, Preset), "settings", "a Preset")
+        need(bool(self.tasks) and all(t in TASKS for t in self.tasks), "tasks", f"some of {', '.join(TASKS)}")
+        need(bool(self.conditions) and all(c in CONDITIONS for c in self.conditions), "conditions",
+             f"some of {', '.join(CONDITIONS)}")
+        need(len(set(self.conditions)) == len(self.conditions), "conditions", "distinct names")
+        need(checks.is_int(self.seed, 0), "seed", "an integer >= 0")
+        need(checks.is_int(self.seed_offset, 0), "seed_offset", "an integer >= 0")
+        need(self.backend in BACKENDS, "backend", BACKENDS)
+        need(self.matmul_precision in MATMUL_PRECISIONS, "matmul_precision", MATMUL_PRECISIONS)
+        need(self.devices is None or checks.is_int(self.devices, 1), "devices", "None (all) or an integer >= 1")
+        need(checks.is_real(self.eval_reserve, 0.0), "eval_reserve", "a finite number of seconds >= 0")
+        for f in ("episodes", "episode_length", "buffer_capacity", "num_candidates", "iterations", "eval_trials",
+                  "seeds", "replay_chunk", "horizon", "checkpoint_every"):
+            checks.require(checks.is_int(getattr(self.settings, f), 1), "SweepConfig.settings", f,
+                           getattr(self.settings, f), "an integer >= 1")
+
+    @property
+    def s(self) -> Preset:
+        return self.settings
+
+    def record(self) -> dict:
+        """``sweep.json``: the run's settings (the test variant of this command is recorded in its own eval file)."""
+        d = dataclasses.asdict(self)
+        d.pop("eval_planner")
+        d["tasks"], d["conditions"] = list(self.tasks), list(self.conditions)
+        d["devices"] = "all" if self.devices is None else self.devices
+        return d
+
+    @classmethod
+    def from_record(cls, rec: dict, **changes) -> "SweepConfig":
+        """The config of a ``sweep.json`` (also one written before an option was retired: ``RETIRED_KEYS``)."""
+        rec = dict(rec)
+        for k, neutral in RETIRED_KEYS.items():
+            v = rec.pop(k, neutral)
+            if neutral is not None and v != neutral:
+                raise ValueError(f"sweep.json: {k}={v!r} was an option of an earlier lira_jax that this version no "
+                                 f"longer has (it behaves as {k}={neutral!r})")
+        rec["settings"] = Preset(**rec["settings"])
+        rec["tasks"], rec["conditions"] = tuple(rec["tasks"]), tuple(rec["conditions"])
+        dev = rec.get("devices", "all")
+        rec["devices"] = None if dev in (None, "all") else int(dev)
+        rec["lira_overrides"] = dict(rec.get("lira_overrides") or {})
+        rec["eval_planner"] = dict(rec.get("eval_planner") or {})
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(rec) - names)
+        if unknown:
+            raise ValueError(f"sweep.json: unknown keys {unknown}")
+        return dataclasses.replace(cls(**rec), **changes)
+
+    def describe(self, agents_per_task: dict) -> str:
+        """The block printed at start: what will run, and where it goes."""
         import jax
 
-        if jax.default_backend() != "gpu":
-            raise UsageError(f"--matmul-precision {args.matmul_precision} needs a GPU (TF32 tensor cores); this JAX "
-                             f"runs on {jax.default_backend()}: use highest or BF16_BF16_F32_X6")
-    if args.rollout == "pallas":
-        import jax
-
-        if jax.default_backend() != "gpu":
-            raise UsageError(f"--rollout pallas needs a GPU (a Triton kernel); this JAX runs on "
-                             f"{jax.default_backend()}: use --rollout xla (or pallas-interpret to check the kernel)")
-    if args.backend not in BACKENDS:
-        raise UsageError(f"--backend {args.backend!r}: allowed {', '.join(BACKENDS)}")
-    if args.eval_backend not in BACKENDS:
-        raise UsageError(f"--eval-backend {args.eval_backend!r}: allowed {', '.join(BACKENDS)}")
-    if args.host_slices > 1:
-        if args.backend == "mjx":
-            raise UsageError(f"--host-slices {args.host_slices} needs the native-MuJoCo driver (--backend mujoco or "
-                             "auto); --backend mjx collects each episode in one program")
-        seeds = args.seeds if args.seeds is not None else PRESETS[args.preset].seeds
-        if seeds % args.host_slices:
-            raise UsageError(f"--host-slices {args.host_slices} must divide --seeds {seeds} (each group's agents, "
-                             "seeds × its conditions, are cut into equal slices)")
-        if args.devices != "all" and int(args.devices) > 1:
-            raise UsageError(f"--host-slices {args.host_slices} with --devices {args.devices}: slices run on one "
-                             "device; use --host-slices 1 to spread agents over several")
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise UsageError(f"--out {args.out!r} exists and is not a directory")
-    parent = os.path.dirname(os.path.abspath(args.out))
-    probe = args.out if os.path.isdir(args.out) else parent
-    while probe and not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.access(probe or ".", os.W_OK):
-        raise UsageError(f"--out {args.out!r}: {probe!r} is not writable")
+        train_b, eval_b = backends(self.backend)
+        names = {"mujoco": "native MuJoCo on the host", "mjx": "MJX on the device"}
+        per_task = ", ".join(f"{t}: {n} agents in {g} program{'s' if g > 1 else ''}"
+                             for t, (n, g) in agents_per_task.items())
+        return "\n".join([
+            f"lira_jax sweep — preset {self.preset}: {', '.join(self.tasks)} × {', '.join(self.conditions)}",
+            f"  {self.s.describe()} ({per_task})",
+            f"  training physics: {names[train_b]}; test physics: {names[eval_b]}; JAX on "
+            f"{jax.default_backend()} ({jax.local_device_count()} device{'s' if jax.local_device_count() > 1 else ''})",
+            f"  output: {os.path.abspath(self.out)}",
+        ] + ([f"  --set {', '.join(f'{k}={v}' for k, v in self.lira_overrides.items())}"] if self.lira_overrides else []))
 
 
 # fields fixed by the task and the normalization, never set from the command line
@@ -286,9 +220,8 @@ def parse_overrides(items, conditions) -> dict:
 
 
 def planner_config(s: Preset, **overrides):
-    """The sweep's AccelMPPIConfig for preset settings ``s`` (``overrides``: fields replaced, e.g. --eval-planner's).
-    Unrolled planner loops: the same plans, ~10 % less time per control step on an H100 (results/bench_policy_gpu.md).
-    """
+    """The sweep's AccelMPPIConfig for preset settings ``s`` (``overrides``: fields replaced, e.g. --eval-planner's);
+    unrolled planner loops (the same plans, less time per control step on a GPU)."""
     from lira_jax import mpc
 
     return dataclasses.replace(mpc.AccelMPPIConfig(horizon=s.horizon, num_candidates=s.num_candidates,
@@ -296,9 +229,8 @@ def planner_config(s: Preset, **overrides):
 
 
 def parse_eval_planner(items, s: Preset) -> dict:
-    """``--eval-planner`` items → ``{field: value}`` (:func:`lira_jax.mpc.parse_overrides`, checked against the
-    preset's planner); fields given the value they already have are dropped, so the paper's test is never relabelled
-    as a variant (UsageError)."""
+    """``--eval-planner`` items → ``{field: value}`` (checked against the preset's planner); fields given the value
+    they already have are dropped, so the paper's test is never relabelled as a variant (UsageError)."""
     from lira_jax import mpc
 
     base = planner_config(s)
@@ -309,28 +241,14 @@ def parse_eval_planner(items, s: Preset) -> dict:
     return {k: v for k, v in out.items() if v != getattr(base, k)}
 
 
-def with_planner(agent, resolved: dict, overrides: Optional[dict] = None):
-    """``agent`` with its AccelMPPI fields ``overrides`` replaced (the same learner, the run's rollout); ``agent``
-    itself when there are none. For tests of trained models with another planner (--eval-planner,
-    scripts/explore_diagnosis.py --planner)."""
+def with_planner(agent, overrides: Optional[dict] = None):
+    """``agent`` with its AccelMPPI fields ``overrides`` replaced (the same learner); ``agent`` itself when there are
+    none. For tests of trained models with another planner (--eval-planner)."""
     if not overrides:
         return agent
     from lira_jax import agent as agent_lib
 
-    return agent_lib.make(agent.learner.config, dataclasses.replace(agent.planner.config, **overrides),
-                          rollout=resolved.get("rollout", "xla"))
-
-
-#: Prefix of the files of tests with a changed planner (``eval_planner-FIELD-VALUE[--FIELD-VALUE].json``).
-EVAL_VARIANT_PREFIX = "eval_planner-"
-
-
-def eval_file_name(eval_planner: Optional[dict] = None) -> str:
-    """``eval.json`` for the paper's test, ``eval_planner-FIELD-VALUE[--FIELD-VALUE...].json`` (fields sorted) for the
-    test with those planner fields changed."""
-    if not eval_planner:
-        return "eval.json"
-    return EVAL_VARIANT_PREFIX + "--".join(f"{k}-{str(v).lower()}" for k, v in sorted(eval_planner.items())) + ".json"
+    return agent_lib.make(agent.learner.config, dataclasses.replace(agent.planner.config, **overrides))
 
 
 def gap_exclude_indices(task: str, text: str) -> tuple:
@@ -362,29 +280,143 @@ def task_overrides(task: str, overrides: dict) -> dict:
     return out
 
 
-def resolve(args) -> dict:
-    """The full settings of this invocation (JSON-able)."""
+# --------------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------------
+def _preset_help() -> str:
+    return "; ".join(f"{name}: {p.describe()}" for name, p in PRESETS.items())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lira_jax.lira import CONDITIONS
+
+    p = argparse.ArgumentParser(
+        prog="python -m lira_jax.sweep",
+        description="Train, evaluate and report LiRA on the worm tasks (all seeds of a condition in one program).",
+        epilog=f"Presets — {_preset_help()}. Outputs: OUT/<task>/summary.md with the tables and figures; "
+               "docs/training.md explains every file.")
+    p.add_argument("--preset", default="quick", choices=tuple(PRESETS),
+                   help="smoke (seconds), quick (the default: minutes on a CPU), paper (the paper's protocol, a GPU job)")
+    p.add_argument("--task", default="tail3", choices=TASKS + ("all",), help="worm task (default tail3)")
+    p.add_argument("--conditions", default="nominal,full,proposal",
+                   help=f"comma-separated, from: {', '.join(CONDITIONS)} (default nominal,full,proposal)")
+    p.add_argument("--seeds", type=checks.int_arg("--seeds"), default=None,
+                   help="seeds per condition (default: the preset's)")
+    p.add_argument("--seed-offset", type=checks.int_arg("--seed-offset", 0), default=0,
+                   help="first seed index (default 0): seeds offset … offset+seeds-1, e.g. one range per host")
+    p.add_argument("--seed", type=checks.int_arg("--seed", 0), default=0, help="base random seed (default 0)")
+    p.add_argument("--episodes", type=checks.int_arg("--episodes"), default=None,
+                   help="training episodes (default: the preset's; larger on --resume extends a run)")
+    p.add_argument("--eval-trials", type=checks.int_arg("--eval-trials"), default=None,
+                   help="test trials per disturbance (default: the preset's)")
+    p.add_argument("--checkpoint-every", type=checks.int_arg("--checkpoint-every"), default=None,
+                   help="episodes between checkpoints (default: the preset's)")
+    p.add_argument("--out", default="runs/sweep", help="output directory (default runs/sweep)")
+    p.add_argument("--resume", action="store_true", help="continue (or extend, or evaluate) the run in --out")
+    p.add_argument("--time-limit", type=checks.seconds_arg("--time-limit"), default=None,
+                   help="stop cleanly after a checkpoint once this many seconds have passed (exit code 3)")
+    p.add_argument("--eval-reserve", type=checks.seconds_arg("--eval-reserve", strict=False), default=0.0,
+                   help="with --time-limit: evaluate only if this many seconds are left, else stop (exit 3) and "
+                        "evaluate on --resume (default 0)")
+    p.add_argument("--backend", default="auto", choices=BACKENDS,
+                   help="training physics: mujoco (native, from the host; what auto picks) or mjx (one program "
+                        "per episode); the test uses MJX on a GPU and native MuJoCo on a CPU")
+    p.add_argument("--devices", default="all",
+                   help="'all' (default) or N: shard each group's agents over that many local devices")
+    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
+                   help="jax_default_matmul_precision (default highest: float32, as the PyTorch original)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="override a LiRAConfig field of every condition, e.g. --set rho=1.0 (repeatable; recorded "
+                        "in sweep.json and the checkpoints)")
+    p.add_argument("--eval-planner", action="append", default=[], metavar="FIELD=VALUE",
+                   help="test the trained models with an AccelMPPIConfig field changed, e.g. warm_start_ratio=1.0 "
+                        "(repeatable; written beside eval.json, reported in its own table)")
+    p.add_argument("--no-normalize", action="store_true",
+                   help="feed raw states to the networks, as the paper (docs/deviations.md)")
+    p.add_argument("--no-eval", action="store_true", help="train only")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also write TensorBoard scalars (pip install 'lira_jax[tensorboard]')")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def config_from_args(args) -> SweepConfig:
+    """The SweepConfig of parsed arguments, every value checked (UsageError)."""
+    from lira_jax.lira import CONDITIONS
+
+    conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    if not conds:
+        raise UsageError("--conditions: give at least one condition")
+    bad = [c for c in conds if c not in CONDITIONS]
+    if bad:
+        raise UsageError(f"--conditions: unknown {', '.join(bad)}; allowed: {', '.join(CONDITIONS)}")
+    if len(set(conds)) != len(conds):
+        raise UsageError(f"--conditions: duplicates in {args.conditions!r}")
+    if args.devices != "all" and not (args.devices.isdigit() and int(args.devices) >= 1):
+        raise UsageError(f"--devices {args.devices!r}: 'all' or an integer >= 1")
     pre = PRESETS[args.preset]
-    pre = dataclasses.replace(
-        pre,
-        episodes=args.episodes or pre.episodes,
-        seeds=args.seeds or pre.seeds,
-        eval_trials=args.eval_trials or pre.eval_trials,
-        checkpoint_every=args.checkpoint_every or pre.checkpoint_every)
+    pre = dataclasses.replace(pre, episodes=args.episodes or pre.episodes, seeds=args.seeds or pre.seeds,
+                              eval_trials=args.eval_trials or pre.eval_trials,
+                              checkpoint_every=args.checkpoint_every or pre.checkpoint_every)
     if pre.buffer_capacity == 0:
         pre = dataclasses.replace(pre, buffer_capacity=pre.episodes * pre.episode_length)
-    tasks = list(TASKS) if args.task == "all" else [args.task]
-    return {"preset": args.preset, "settings": dataclasses.asdict(pre), "tasks": tasks,
-            "conditions": args.conditions, "seed": args.seed, "backend": args.backend,
-            "eval_backend": args.eval_backend, "out": args.out,
-            "matmul_precision": args.matmul_precision, "normalize": not args.no_normalize,
-            "devices": args.devices, "tensorboard": args.tensorboard, "seed_offset": args.seed_offset,
-            "threads": args.threads, "host_wait": args.host_wait, "eval_reserve": args.eval_reserve, "rollout": args.rollout,
-            "replay_unroll": args.replay_unroll, "host_slices": args.host_slices,
-            "lira_overrides": args.overrides,
-            "eval_planner": args.eval_planner}
+    overrides = parse_overrides(args.overrides, conds)
+    eval_planner = parse_eval_planner(args.eval_planner, pre)
+    if eval_planner and args.no_eval:
+        raise UsageError("--eval-planner with --no-eval: --eval-planner changes the test, which --no-eval skips")
+    try:
+        return SweepConfig(preset=args.preset, settings=pre, tasks=TASKS if args.task == "all" else (args.task,),
+                           conditions=conds, seed=args.seed, seed_offset=args.seed_offset, backend=args.backend,
+                           out=args.out, matmul_precision=args.matmul_precision, normalize=not args.no_normalize,
+                           devices=None if args.devices == "all" else int(args.devices),
+                           tensorboard=args.tensorboard, eval_reserve=args.eval_reserve, lira_overrides=overrides,
+                           eval_planner=eval_planner)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
+def check_environment(cfg: SweepConfig) -> None:
+    """What the arguments ask of this machine: paths, packages, the JAX backend (UsageError)."""
+    if cfg.tensorboard:
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboardX") is None:
+            raise UsageError("--tensorboard needs the tensorboardX package: pip install 'lira_jax[tensorboard]'")
+    if cfg.matmul_precision.startswith("TF32"):
+        import jax
+
+        if jax.default_backend() != "gpu":
+            raise UsageError(f"--matmul-precision {cfg.matmul_precision} needs a GPU (TF32 tensor cores); this JAX "
+                             f"runs on {jax.default_backend()}: use highest or BF16_BF16_F32_X6")
+    out = cfg.out
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(f"--out {out!r} exists and is not a directory")
+    probe = os.path.abspath(out)
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe):
+        raise UsageError(f"--out {out!r}: {probe!r} is a file, not a directory")
+    if not os.access(probe, os.W_OK):
+        raise UsageError(f"--out {out!r}: {probe!r} is not writable")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """Parsed arguments with ``.config`` (the SweepConfig); a bad argument exits with code 2 and a message."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    try:
+        args.config = config_from_args(args)
+        check_environment(args.config)
+    except UsageError as e:
+        p.print_usage(sys.stderr)
+        print(f"{p.prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+    return args
+
+
+# --------------------------------------------------------------------------------------------------
+# Groups: what one compiled program trains
+# --------------------------------------------------------------------------------------------------
 def agent_keys(seed: int, labels):
     """Per-agent keys from each agent's label alone: ``(init [A], train [A], evaluation [A])``.
 
@@ -432,12 +464,9 @@ NORMALIZATION_RTOL = 1e-6
 def _saved_normalization(members, ckpt_dir):
     """``members`` with the normalization recorded in ``ckpt_dir``'s latest checkpoint, where it agrees with this
     machine's to ``NORMALIZATION_RTOL``. The statistics come from a native MuJoCo simulation whose last digits
-    differ between CPUs (≈ 1e-9 relative between the GPU host and this project's CPU machine), so without this a
-    run could not be resumed, nor evaluated, on another machine: the checkpoint fingerprint compares the values
-    exactly. Values further apart (another simulator or task definition) are left alone, and the fingerprint
-    check refuses the checkpoint with the differences."""
-    import dataclasses
-
+    differ between CPUs, so without this a run could not be resumed, nor evaluated, on another machine (the
+    fingerprint compares the values exactly). Values further apart (another simulator or task definition) are left
+    alone, and the fingerprint check refuses the checkpoint with the differences."""
     import numpy as np
 
     from lira_jax.checkpoint import saved_config
@@ -456,17 +485,16 @@ def _saved_normalization(members, ckpt_dir):
     return out
 
 
-def _backends(args_backend, args_eval_backend):
+def backends(backend: str) -> tuple[str, str]:
+    """(training physics, test physics): "mujoco" (native) or "mjx"."""
     import jax
 
-    on_gpu = jax.default_backend() != "cpu"
-    train_b = "mujoco" if args_backend == "auto" else args_backend
-    eval_b = ("mjx" if on_gpu else "mujoco") if args_eval_backend == "auto" else args_eval_backend
-    return train_b, eval_b
+    train_b = "mujoco" if backend == "auto" else backend
+    return train_b, ("mjx" if jax.default_backend() != "cpu" else "mujoco")
 
 
 class GroupSetup(NamedTuple):
-    """Everything one group of a sweep needs, as ``run`` builds it (also for tools that reopen a run)."""
+    """Everything one group of a sweep needs (also for tools that reopen a run)."""
 
     task: str
     name: str
@@ -486,94 +514,83 @@ class GroupSetup(NamedTuple):
     mesh: Any
 
 
-def settings_of(resolved: dict) -> Preset:
-    return Preset(**resolved["settings"])
+#: fingerprint entries of options the sweep no longer has, at the values it behaves as now (a checkpoint that
+#: recorded them resumes)
+_RETIRED_FINGERPRINT = {"rollout": "xla", "train": {"replay_unroll": 1, "host_slices": 1}}
 
 
-def group_setups(resolved: dict, tasks=None):
-    """Yield a :class:`GroupSetup` per (task, group) of a resolved sweep config (``sweep.json``), in run order;
-    ``tasks``: only these (default: all of the config's)."""
+def _merge_defaults(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge_defaults(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def group_setups(cfg: SweepConfig, tasks=None):
+    """Yield a :class:`GroupSetup` per (task, group) of ``cfg``, in run order; ``tasks``: only these."""
     import jax
 
     import envs.worm as worm
     from lira_jax import agent as agent_lib
-    from lira_jax import lira, train
+    from lira_jax import lira, rollout, train
     from lira_jax.checkpoint import config_record
 
-    s = settings_of(resolved)
-    train_b, eval_b = _backends(resolved["backend"], resolved["eval_backend"])
-    collect = "host" if train_b == "mujoco" else "jit"
+    s = cfg.s
+    train_b, eval_b = backends(cfg.backend)
     mpc_cfg = planner_config(s)
     tcfg = train.TrainConfig(episodes=s.episodes, episode_length=s.episode_length,
                              buffer_capacity=s.buffer_capacity, replay_chunk=s.replay_chunk,
-                             collect=collect, checkpoint_every=s.checkpoint_every,
-                             host_wait=resolved.get("host_wait", "block"),
-                             replay_unroll=resolved.get("replay_unroll", 1),
-                             host_slices=resolved.get("host_slices", 1))
-    for task in (resolved["tasks"] if tasks is None else tasks):
-        def make_env(backend):
-            threads = resolved.get("threads")
-            return worm.make(task, backend, **({"nthread": threads} if threads and backend == "mujoco" else {}))
-
-        env = make_env(train_b)
-        env_eval = env if eval_b == train_b else make_env(eval_b)
-        overrides = worm.normalization(task) if resolved.get("normalize", True) else {}
-        overrides.update(task_overrides(task, resolved.get("lira_overrides") or {}))
-        groups = groups_of(resolved["conditions"], env.obs_size, env.action_size, env.disturbance_size,
-                           **overrides)
+                             collect="host" if train_b == "mujoco" else "jit", checkpoint_every=s.checkpoint_every)
+    local = jax.local_devices()
+    want = len(local) if cfg.devices is None else cfg.devices
+    if want > len(local):
+        raise DeviceError(f"--devices {want}: only {len(local)} local devices are visible "
+                          f"({', '.join(d.device_kind for d in local)})")
+    for task in (cfg.tasks if tasks is None else tasks):
+        env = worm.make(task, train_b)
+        env_eval = env if eval_b == train_b else worm.make(task, eval_b)
+        overrides = worm.normalization(task) if cfg.normalize else {}
+        overrides.update(task_overrides(task, cfg.lira_overrides))
+        groups = groups_of(cfg.conditions, env.obs_size, env.action_size, env.disturbance_size, **overrides)
         for gname, members in groups.items():
-            members = _saved_normalization(members, os.path.join(resolved["out"], task, gname, "checkpoints"))
+            members = _saved_normalization(members, os.path.join(cfg.out, task, gname, "checkpoints"))
             labels, hypers = [], []
-            for c, cfg in members:
-                offset = resolved.get("seed_offset", 0)
-                for seed in range(offset, offset + s.seeds):
+            for c, lcfg in members:
+                for seed in range(cfg.seed_offset, cfg.seed_offset + s.seeds):
                     labels.append({"task": task, "condition": c, "seed": seed})
-                    hypers.append(cfg.hyper())
-            init_keys, run_keys, eval_keys = agent_keys(resolved["seed"], labels)
-            rollout = resolved.get("rollout", "xla")
-            agent = agent_lib.make(members[0][1], mpc_cfg, rollout=rollout)
-            local = jax.local_devices()
-            want = len(local) if resolved.get("devices", "all") == "all" else int(resolved["devices"])
-            if tcfg.host_slices > 1 and resolved.get("devices", "all") == "all":
-                want = 1  # slices alternate on one device (an explicit --devices N > 1 is refused when parsing)
-            if want > len(local):
-                raise DeviceError(f"--devices {want}: only {len(local)} local devices are visible "
-                                  f"({', '.join(d.device_kind for d in local)})")
-            mesh = train.agent_mesh(len(labels), local[:want]) if want > 1 else None
-            if mesh is not None and tcfg.host_slices > 1:  # a sweep.json edited by hand
-                raise DeviceError(f"--host-slices {tcfg.host_slices}: slices run on one device, not {want}; use "
-                                  "--devices 1 (or --host-slices 1 to spread the agents over several)")
+                    hypers.append(lcfg.hyper())
+            init_keys, run_keys, eval_keys = agent_keys(cfg.seed, labels)
+            agent = agent_lib.make(members[0][1], mpc_cfg)
+            mesh = rollout.agent_mesh(len(labels), local[:want]) if want > 1 else None
             trainer = train.make_trainer(agent, env, tcfg, mesh=mesh)
             # the episode count (and with it the buffer size of the smaller presets) and the checkpoint
-            # interval may change on --resume: a run can be extended. A checkpoint from before a field existed
-            # resumes while that field is at its default.
+            # interval may change on --resume: a run can be extended
             fp, fp_defaults = config_record(
                 {"task": task, "group": gname, "labels": labels, "lira": dict(members), "mpc": mpc_cfg,
-                 "train": tcfg, "env": env.config, "seed": resolved["seed"], "rollout": rollout},
-                exclude={"train": ("episodes", "checkpoint_every", "buffer_capacity", "host_wait")})
-            yield GroupSetup(task=task, name=gname, dir=os.path.join(resolved["out"], task, gname), agent=agent,
+                 "train": tcfg, "env": env.config, "seed": cfg.seed},
+                exclude={"train": ("episodes", "checkpoint_every", "buffer_capacity")})
+            yield GroupSetup(task=task, name=gname, dir=os.path.join(cfg.out, task, gname), agent=agent,
                              trainer=trainer, env=env, env_eval=env_eval,
                              eval_collect="host" if eval_b == "mujoco" else "jit", labels=labels,
                              hypers=lira.stack_hypers(hypers), init_keys=init_keys, run_keys=run_keys,
-                             eval_keys=eval_keys, fingerprint=fp, fingerprint_defaults=fp_defaults, mesh=mesh)
+                             eval_keys=eval_keys, fingerprint=fp,
+                             fingerprint_defaults=_merge_defaults(fp_defaults, _RETIRED_FINGERPRINT), mesh=mesh)
 
 
-def test_disturbances_of(resolved: dict, dim: int, steps: Optional[int] = None) -> dict:
+def test_disturbances_of(cfg: SweepConfig, dim: int, steps: Optional[int] = None) -> dict:
     """The run's test disturbances (``evaluate.test_disturbances`` from the run's seed, its eval_trials and, unless
     ``steps`` is given, its episode length): the same sequences for every model of every group."""
     import jax
 
     from lira_jax import evaluate
 
-    s = settings_of(resolved)
-    return evaluate.test_disturbances(jax.random.key(resolved["seed"] + 2), s.eval_trials,
-                                      steps or s.episode_length, dim)
+    return evaluate.test_disturbances(jax.random.key(cfg.seed + 2), cfg.s.eval_trials,
+                                      steps or cfg.s.episode_length, dim)
 
 
 def restore_group(g: GroupSetup, episode: Optional[int] = None):
     """``(episode, agents, buffers, meta)`` of group ``g``'s checkpoint after ``episode`` (default: the latest),
-    restored into the group's own structure (for scripts that reopen a run, e.g. ``scripts/gap_decomposition.py``);
-    ``None`` when the group has no checkpoint."""
+    restored into the group's own structure (for tools that reopen a run); ``None`` when it has no checkpoint."""
     from lira_jax.checkpoint import RunCheckpointer
 
     ckpt = RunCheckpointer(os.path.join(g.dir, "checkpoints"), g.fingerprint, defaults=g.fingerprint_defaults)
@@ -588,104 +605,171 @@ def restore_group(g: GroupSetup, episode: Optional[int] = None):
     return ep, agents, buffers, meta
 
 
-def run(resolved: dict, resume: bool, progress: bool = True, do_eval: bool = True, do_report: bool = True,
-        time_limit: Optional[float] = None):
+# --------------------------------------------------------------------------------------------------
+# Running
+# --------------------------------------------------------------------------------------------------
+def run(cfg: SweepConfig, resume: bool = False, progress: bool = True, do_eval: bool = True,
+        do_report: bool = True, time_limit: Optional[float] = None, log=print,
+        stop: Optional[threading.Event] = None) -> dict:
+    """Train, test and report every group of ``cfg``; returns each group's timing. Everything that can refuse the
+    run (a checkpoint of other settings, a run ahead of ``--episodes``, a folder in use) is checked before anything
+    is written; ``stop`` set (e.g. by a signal) ends the run cleanly after the running episode's checkpoint."""
     import jax
 
     from lira_jax import train
 
-    s = settings_of(resolved)
     deadline = None if time_limit is None else time.perf_counter() + time_limit
-    jax.config.update("jax_default_matmul_precision", resolved.get("matmul_precision", "highest"))
-    out = resolved["out"]
-    # refuse before anything is written: a run's sweep.json keeps describing its checkpoints
-    for g in group_setups(resolved):
-        train.check_run_dir(g.dir, g.fingerprint, g.fingerprint_defaults, resume=resume)
-    os.makedirs(out, exist_ok=True)
-    # sweep.json describes the run (its models); a changed test planner is recorded in its own eval file
-    train.write_json_atomic(os.path.join(out, "sweep.json"),
-                            {k: v for k, v in resolved.items() if k != "eval_planner"})
-    device = jax.devices()[0]
-    summary = {}
-    for task in resolved["tasks"]:
-        # one task at a time: its report is written before the next task's groups are built
-        for g in group_setups(resolved, tasks=[task]):
-            summary[f"{task}/{g.name}"] = _run_one(g, resolved, s, resume, progress, do_eval, deadline, device)
-        if do_report:
-            from lira_jax import report
-            report.write_summary(os.path.join(out, task))
+    jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
+    setups = list(group_setups(cfg))
+    os.makedirs(cfg.out, exist_ok=True)
+    with runio.RunLock(cfg.out) as lock:
+        # refuse before anything is written: a run's sweep.json keeps describing its checkpoints
+        found = [train.check_run_dir(g.dir, g.fingerprint, g.fingerprint_defaults, resume=resume,
+                                     episodes=cfg.s.episodes) for g in setups]
+        lock.claim()
+        per_task = {}
+        for g in setups:
+            n, k = per_task.get(g.task, (0, 0))
+            per_task[g.task] = (n + len(g.labels), k + 1)
+        say = log if log is not None else (lambda line: None)
+        say(cfg.describe(per_task))
+        if resume and all(f is None for f in found):
+            say(f"  --resume: {cfg.out} holds no checkpoint yet, so this starts a new run")
+        runio.write_json_atomic(os.path.join(cfg.out, "sweep.json"), cfg.record())
+        device = jax.devices()[0]
+        summary = {}
+        for task in cfg.tasks:
+            # one task at a time: its report is written before the next task's groups run
+            for g in (g for g in setups if g.task == task):
+                summary[f"{task}/{g.name}"] = _run_one(g, cfg, resume, progress, do_eval, deadline, device, stop)
+            if do_report:
+                from lira_jax import report
+                report.write_summary(os.path.join(cfg.out, task), title=f"{task}, preset {cfg.preset}")
     return summary
 
 
-def _run_one(g: GroupSetup, resolved: dict, s: Preset, resume: bool, progress: bool, do_eval: bool,
-             deadline, device) -> dict:
+def _eval_done(path: str, log) -> bool:
+    """Whether ``path`` holds a complete test record (a damaged one is named and run again)."""
+    if not os.path.exists(path):
+        return False
+    try:
+        with open(path) as f:
+            rec = json.load(f)
+        if isinstance(rec, dict) and "returns" in rec and "labels" in rec:
+            return True
+        why = "it lacks its returns"
+    except (OSError, ValueError) as e:
+        why = f"{type(e).__name__}: {e}"
+    log(f"{path} is damaged ({why}): testing the models again")
+    return False
+
+
+def _run_one(g: GroupSetup, cfg: SweepConfig, resume: bool, progress: bool, do_eval: bool, deadline, device,
+             stop=None) -> dict:
     """Train (or resume) one group, then test it; returns its timing."""
     import numpy as np
 
     from lira_jax import evaluate, train
 
+    s = cfg.s
     gdir = g.dir
-    t0 = time.perf_counter()
+    os.makedirs(gdir, exist_ok=True)
+    record = runio.InvocationRecord(os.path.join(gdir, "invocations.jsonl"), device=device.device_kind,
+                                    platform=device.platform)
+    status = "failed"
     try:
         state, history = train.run_group(
             g.trainer, labels=g.labels, hypers=g.hypers,
             init_keys=g.init_keys, run_keys=g.run_keys, run_dir=gdir, config=g.fingerprint,
             config_defaults=g.fingerprint_defaults,
             resume=resume, progress=progress, desc=f"{g.task}/{g.name} ({len(g.labels)} agents)",
-            deadline=deadline, tensorboard=resolved.get("tensorboard", False))
-    finally:  # one line per invocation: the wall time of a run resumed across jobs adds up
-        if os.path.isdir(gdir):
-            train.append_jsonl(os.path.join(gdir, "invocations.jsonl"), [{
-                "wall_s": time.perf_counter() - t0, "device": device.device_kind,
-                "platform": device.platform, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "machine": train.machine_info()}])
-    wall_train = sum(r["wall_s"] for r in train.read_jsonl(os.path.join(gdir, "invocations.jsonl")))
+            deadline=deadline, tensorboard=cfg.tensorboard, stop=stop,
+            on_checkpoint=lambda ep: record.update(episode=ep))
+        status = "trained"
+    except train.Stopped:
+        status = "stopped"
+        raise
+    finally:  # the wall time of a run resumed across commands adds up over its records
+        record.update(status=status)
+    wall_train = sum(r["wall_s"] for r in runio.read_jsonl(os.path.join(gdir, "invocations.jsonl")))
     timing = {"train_wall_s": wall_train, "device": device.device_kind, "platform": device.platform,
               "agents": len(g.labels), "collect": g.trainer.config.collect,
               "devices_used": 1 if g.mesh is None else int(g.mesh.devices.size)}
-    eval_planner = resolved.get("eval_planner") or {}
-    eval_path = os.path.join(gdir, eval_file_name(eval_planner))
-    if do_eval and not (resume and os.path.exists(eval_path)):
-        if deadline is not None and deadline - time.perf_counter() < resolved.get("eval_reserve", 0.0):
+    eval_path = os.path.join(gdir, runio.eval_file_name(cfg.eval_planner))
+    if do_eval and not (resume and _eval_done(eval_path, print)):
+        if deadline is not None and deadline - time.perf_counter() < cfg.eval_reserve:
             # training is complete and checkpointed; the evaluation runs on --resume
             raise train.TimeLimitReached(s.episodes)
         t1 = time.perf_counter()
         # the trained models, tested with another planner where asked (same disturbances, trials and keys)
-        agent = with_planner(g.agent, resolved, eval_planner)
+        agent = with_planner(g.agent, cfg.eval_planner)
         evaluator = train.make_evaluator(agent, g.env_eval, s.episode_length, g.eval_collect, mesh=g.mesh)
-        dists = test_disturbances_of(resolved, g.env.disturbance_size)
-        returns = evaluate.evaluate_models(evaluator, state.agents.lira.params,
-                                           state.agents.lira.hyper, dists, g.eval_keys)
+        dists = test_disturbances_of(cfg, g.env.disturbance_size)
+
+        def check_stop(t):  # the host driver calls it every control step
+            if stop is not None and stop.is_set():
+                raise train.Stopped(s.episodes, "stop requested by a signal during the test (it runs again on --resume)")
+
+        returns = evaluate.evaluate_models(evaluator, state.agents.lira.params, state.agents.lira.hyper, dists,
+                                           g.eval_keys, progress=check_stop)
         timing["eval_wall_s"] = time.perf_counter() - t1
-        record = {"labels": g.labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},
-                  "trials": s.eval_trials, "episode_length": s.episode_length, "timing": timing}
-        if eval_planner:
-            record["planner_overrides"] = dict(eval_planner)
-            record["planner"] = dataclasses.asdict(agent.planner.config)
-        train.write_json_atomic(eval_path, record)
+        rec = {"labels": g.labels, "returns": {k: np.asarray(v).tolist() for k, v in returns.items()},
+               "trials": s.eval_trials, "episode_length": s.episode_length, "timing": timing}
+        if cfg.eval_planner:
+            rec["planner_overrides"] = dict(cfg.eval_planner)
+            rec["planner"] = dataclasses.asdict(agent.planner.config)
+        runio.write_json_atomic(eval_path, rec)
+        record.update(status="tested")
     return timing
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    resolved = resolve(args)
-    from lira_jax.train import EvalOnlyCheckpointError, RunExistsError, TimeLimitReached
-    from lira_jax.checkpoint import ConfigMismatchError
+#: exit codes of ``python -m lira_jax.sweep``
+EXIT_OK, EXIT_REFUSED, EXIT_STOPPED = 0, 2, 3
 
+
+def _install_stop_signals(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT: the first sets ``stop`` (the run ends after its running episode's checkpoint, exit 3);
+    a second ends the process at once (exit 128 + the signal's number; the last sealed checkpoint stands)."""
+    def handler(signum, frame):
+        name = signal.Signals(signum).name
+        if stop.is_set():
+            print(f"python -m lira_jax.sweep: {name} again: stopping now (resume from the last checkpoint)",
+                  file=sys.stderr, flush=True)
+            os._exit(128 + signum)
+        stop.set()
+        print(f"python -m lira_jax.sweep: {name}: stopping after this episode's checkpoint (a second signal stops "
+              "at once)", file=sys.stderr, flush=True)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)
+
+
+def main(argv=None):
+    """The command line; exit codes: 0 done, 2 refused before training (a bad argument, a checkpoint of other
+    settings, a run ahead of --episodes, a folder in use, no checkpoint that verifies), 3 stopped cleanly after a
+    checkpoint (--time-limit, SIGTERM, SIGINT): resume with --resume."""
+    args = parse_args(argv)
+    cfg = args.config
+    from lira_jax.checkpoint import ConfigMismatchError, NoVerifiedCheckpoint
+    from lira_jax.train import RunAheadError, Stopped
+
+    stop = threading.Event()
+    _install_stop_signals(stop)
     try:
-        summary = run(resolved, resume=args.resume, progress=not args.no_progress,
-                      do_eval=not args.no_eval, do_report=not args.no_report, time_limit=args.time_limit)
-    except (RunExistsError, ConfigMismatchError, DeviceError, EvalOnlyCheckpointError) as e:
+        summary = run(cfg, resume=args.resume, progress=not args.no_progress, do_eval=not args.no_eval,
+                      time_limit=args.time_limit, stop=stop)
+    except (runio.RunExistsError, ConfigMismatchError, DeviceError, runio.EvalOnlyCheckpointError, RunAheadError,
+            runio.RunLockedError, NoVerifiedCheckpoint) as e:
         print(f"python -m lira_jax.sweep: error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    except TimeLimitReached as e:
+        raise SystemExit(EXIT_REFUSED)
+    except Stopped as e:
         print(f"python -m lira_jax.sweep: {e}", file=sys.stderr)
-        raise SystemExit(3)
+        raise SystemExit(EXIT_STOPPED)
     print(json.dumps(summary, indent=1))
-    for task in resolved["tasks"]:
-        path = os.path.join(resolved["out"], task, "summary.md")
+    for task in cfg.tasks:
+        path = os.path.join(cfg.out, task, "summary.md")
         if os.path.exists(path):
-            print(f"summary: {path}")
+            print(f"summary: {path} (figures beside it: learn_*.png, test_performance.png)")
 
 
 if __name__ == "__main__":

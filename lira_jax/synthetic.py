@@ -9,7 +9,7 @@ collapsed to one transition per step). The coupling c sets how much the disturba
 - c = 0: d cannot matter, the gap stays below ρ → λ should fall toward 0.
 
 ``run`` trains one or several learners (vmapped over couplings and seeds) and returns the per-step
-metrics; ``scripts/synthetic_lambda.py`` and ``tests/test_lira.py`` use it.
+metrics (the tests of the learning rule use it).
 """
 from __future__ import annotations
 

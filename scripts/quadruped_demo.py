@@ -3,11 +3,11 @@ simulation): LiRA with the state-dependent λ learns stride and stiffness throug
 UDP link against ``envs.quadruped_sim`` in lock-step, then the models before / in the middle / after
 learning (the paper's 0 min / 40 min / 80 min) are tested under the ~30 N and ~150 N periodic forces.
 
-    python scripts/quadruped_demo.py [--minutes 60] [--run-dir runs/quadruped_demo] [--out results]
+    python scripts/quadruped_demo.py [--minutes 60] [--run-dir runs/quadruped_demo] [--out results/quadruped]
                                      [--resume] [--eval-only] [--seed 0]
 
 1. Calibration: fixed q-VAE input statistics (mean, std per dimension) from scripted simulator episodes
-   (standing, stepping, random smooth actions, pushes up to 150 N) -> ``results/quadruped_obs_stats.json``.
+   (standing, stepping, random smooth actions, pushes up to 150 N) -> ``results/quadruped/quadruped_obs_stats.json``.
 2. Training: ``lira_jax.quadruped.host.HostLoop`` (paper settings: 256 candidates, H = 12, K = 4, warm start,
    exploration noise, replay of the whole buffer once per episode in minibatches of 32, checkpoint every
    episode) against ``python -m envs.quadruped_sim --mode lockstep`` started as a separate process, for
@@ -17,10 +17,10 @@ learning (the paper's 0 min / 40 min / 80 min) are tested under the ~30 N and ~1
    iterations) for 600 steps under ``NOMINAL_TEST_FORCE`` (30 N) and ``LARGE_TEST_FORCE`` (150 N) pulses;
    a test ends early only if the robot falls or leaves the field (as in the paper's tests); the step at
    which r1's or r2's clip would have ended a training episode is recorded.
-4. Outputs (small, committed): ``results/quadruped_demo.json``, ``results/quadruped_demo.md`` and the
-   figures ``results/quadruped_demo_learning.png`` (disturbance scale, λ and episode length over learning),
-   ``results/quadruped_demo_tests.png`` (responses of the three models) and
-   ``results/quadruped_demo_progress.png`` (test returns of every snapshot). Large files (checkpoints,
+4. Outputs (small, committed): ``results/quadruped/quadruped_demo.json``, ``results/quadruped/quadruped_demo.md`` and the
+   figures ``results/quadruped/quadruped_demo_learning.png`` (disturbance scale, λ and episode length over learning),
+   ``results/quadruped/quadruped_demo_tests.png`` (responses of the three models) and
+   ``results/quadruped/quadruped_demo_progress.png`` (test returns of every snapshot). Large files (checkpoints,
    snapshots, traces) stay in ``--run-dir``.
 """
 from __future__ import annotations
@@ -139,7 +139,7 @@ def train(args, cfg, run_dir: str) -> dict:
 
     def save_state():
         demo["train_wall_s"] = base_wall + time.perf_counter() - t0
-        from lira_jax.train import write_json_atomic
+        from lira_jax.runio import write_json_atomic
         write_json_atomic(state_path, demo)
 
     def snapshot(episode, state, robot_time):
@@ -423,7 +423,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=60.0, help="wall-clock budget of the training phase")
     p.add_argument("--run-dir", default=os.path.join(ROOT, "runs", "quadruped_demo"))
-    p.add_argument("--out", default=os.path.join(ROOT, "results"))
+    p.add_argument("--out", default=os.path.join(ROOT, "results", "quadruped"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--snapshot-robot-s", type=float, default=60.0,
                    help="save a parameter snapshot every this many seconds of robot time (default 60)")
@@ -443,7 +443,7 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_default_matmul_precision", "highest")
     from lira_jax.quadruped import host as H
-    from lira_jax.train import read_jsonl, write_json_atomic
+    from lira_jax.runio import read_jsonl, write_json_atomic
 
     os.makedirs(args.run_dir, exist_ok=True)
     os.makedirs(args.out, exist_ok=True)

@@ -2,7 +2,8 @@
 at most K = 4 AccelMPPI iterations, warm start, exploration noise) against the simulated robot running on
 the wall clock (20 Hz commands, 100 Hz internal loop) in a separate process, over the UDP link on loopback.
 
-    python scripts/quadruped_realtime.py [--episodes 4] [--episode-length 600] [--out results/quadruped_realtime.json]
+    python scripts/quadruped_realtime.py [--episodes 4] [--episode-length 600]
+                                         [--out results/quadruped/quadruped_realtime.json]
                                          [--snapshot runs/quadruped_demo/snapshots/episode_XXXXX.msgpack]
 
 Per control step: the control cycle (OBS received -> CMD sent: encode, adversary, MPC, noise, send), the
@@ -75,12 +76,12 @@ def main(argv=None) -> int:
     p.add_argument("--clip", action="store_true", help="end episodes at r1/r2's clip (the training rule)")
     p.add_argument("--no-learn", action="store_true", help="no learning phase between episodes")
     p.add_argument("--snapshot", default=None, help="learned parameters to start from (host.save_snapshot file)")
-    p.add_argument("--obs-stats", default=os.path.join(ROOT, "results", "quadruped_obs_stats.json"),
+    p.add_argument("--obs-stats", default=os.path.join(ROOT, "results", "quadruped", "quadruped_obs_stats.json"),
                    help="q-VAE input statistics (as the demo; 'none' for none)")
     p.add_argument("--ema-alpha", type=float, default=0.02, help="the simulated robot's smoothing (as the demo)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--matmul-precision", default="highest")
-    p.add_argument("--out", default=os.path.join(ROOT, "results", "quadruped_realtime.json"))
+    p.add_argument("--out", default=os.path.join(ROOT, "results", "quadruped", "quadruped_realtime.json"))
     args = p.parse_args(argv)
 
     import jax
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_default_matmul_precision", args.matmul_precision)
     from lira_jax.quadruped import host as H
     from lira_jax.quadruped import link as L
-    from lira_jax.train import write_json_atomic
+    from lira_jax.runio import write_json_atomic
 
     shift = scale = ()
     if args.obs_stats and args.obs_stats != "none" and os.path.exists(args.obs_stats):

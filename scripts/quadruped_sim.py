@@ -1,6 +1,6 @@
 """Demonstrations and measurements of the simulated quadruped (envs.quadruped_sim), CPU only.
 
-    python scripts/quadruped_sim.py [--seconds 30] [--seed 0] [--link] [--out results/quadruped_sim.json]
+    python scripts/quadruped_sim.py [--seconds 30] [--seed 0] [--link] [--out results/quadruped/quadruped_sim.json]
 
 Scenarios (fixed controllers, no learning):
 

@@ -48,7 +48,7 @@ def main(argv=None):
     lines = table(a.dirs, a.episodes, a.conditions, a.keys)
     text = "\n".join(lines) + "\n"
     if a.out:
-        from lira_jax.train import write_text_atomic
+        from lira_jax.runio import write_text_atomic
 
         write_text_atomic(a.out, text)
     print(text, end="")

@@ -952,12 +952,240 @@ def test_config_validation_names_the_field():
         F.FaultConfig(ensure_each_by=True)
     with pytest.raises(ValueError, match="loopback"):
         F.FaultProxy(("10.1.2.3", 5000))
+    with pytest.raises(ValueError, match="cmd_loss"):
+        F.FaultConfig(cmd_loss=-0.1)
+    with pytest.raises(ValueError, match="port"):
+        F.FaultProxy(("127.0.0.1", 5000), port=70000)
+    for cls in (L.HostLinkConfig, L.RobotLinkConfig):
+        for bad in (32, 2**31 + 1, 1.5e4):
+            with pytest.raises(ValueError, match="seq_window"):
+                cls(seq_window=bad)
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="cmd_stall_steps"):
+            L.HostLinkConfig(cmd_stall_steps=bad)
+    with pytest.raises(ValueError, match="cmd_resend_s.*below obs_timeout_s"):
+        L.HostLinkConfig(cmd_resend_s=0.25)  # = obs_timeout_s: the safe stop would come first
+    cfg = L.HostLinkConfig()
+    assert (cfg.cmd_resend_s, cfg.obs_timeout_s, cfg.cmd_stall_steps, cfg.seq_window) == (0.02, 0.25, 5, 2**16)
+    assert L.HostLinkConfig(cmd_stall_steps=None, cmd_resend_s=None).cmd_stall_steps is None
 
 
 def test_link_module_is_light():
     code = ("import sys, lira_jax.quadruped.link, lira_jax.quadruped.faults; "
             "bad = [m for m in ('jax', 'torch', 'mujoco', 'flax') if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+# ------------------------------------------------------------------------------------------------------
+# sequence window and wrap-around, the command-stall rule, the terminating OBS (docs §5.3, §5.4, §5.7)
+# ------------------------------------------------------------------------------------------------------
+
+
+def test_seq_window_is_bounded_and_wraps():
+    from lira_jax.quadruped.link.transport import SeqWindow, next_seq, seq_older
+
+    top = 2**32 - 1
+    w = SeqWindow(1000)
+    assert w.check(top - 2) is None
+    assert [w.check(s) for s in (top - 1, top, 1, 2)] == [None] * 4  # wraps to 1 (0 is never sent)
+    assert w.check(top) == "duplicate" and w.check(1) == "duplicate"  # the bitmap reaches across the wrap
+    assert w.check(4) is None and w.check(3) == "out_of_order" and w.check(3) == "duplicate"
+    assert w.check(4 + 999) is None  # the far edge of the window
+    assert w.check(1003 + 1000) == "out_of_window"  # one beyond it: dropped and counted ...
+    assert w.highest == 1003 and w.check(1004) is None  # ... and the genuine stream goes on
+    assert w.check(1004 - 500) == "out_of_order"  # late, beyond the bitmap but within the window
+    assert w.check(1004 + 2**31) == "out_of_window"  # half-way round: neither ahead nor behind
+    default = SeqWindow()
+    assert default.window == 2**16 and default.check(10) is None and default.check(10) == "duplicate"
+    assert default.check(0xFFFFFFF0) == "out_of_window" and default.check(9) == "out_of_window"  # before the first
+    assert default.check(11) is None and default.check(10) == "duplicate"
+    assert next_seq(top) == 1 and next_seq(5) == 6
+    assert seq_older(top, 1) and not seq_older(1, top) and not seq_older(7, 7) and seq_older(3, 7)
+
+
+def test_forged_far_ahead_sequence_number_does_not_jam_either_side(fake):
+    """One packet with the session's token and sequence number 0xFFFFFFF0 used to make every later genuine
+    packet look old. Both receivers drop it as out_of_window, and the genuine stream goes on."""
+    host, first = connected_host_with_episode(fake)
+    try:
+        ep = host.episode
+        fake.send_obs(ep, 1, seq=0xFFFFFFF0)
+        fake.send_raw(L.encode_estop(token=fake.token, seq=0xFFFFFFF1, timestamp=0.0, episode=ep))
+        assert host.recv_obs(timeout=0.05) is None and host.counters["out_of_window"] == 2 and host.episode_active
+        for step in (1, 2, 3):
+            fake.send_obs(ep, step)  # the robot's genuine counter
+            got = host.recv_obs(timeout=1.0)
+            assert got is not None and got.step == step
+        c = host.counters
+        assert c["out_of_order"] == c["duplicate"] == c["internal_errors"] == 0 and c["obs_returned"] == 4
+    finally:
+        host.close()
+    robot, h = L.RobotLink(LO), RawHost()
+    try:
+        h.send(robot, L.encode_hello(seq=next(h.seq), timestamp=time.monotonic(), nonce=99))
+        assert isinstance(robot.poll(1.0), L.Hello)
+        tok = h.recv().token
+        h.send(robot, L.encode_reset(token=tok, seq=next(h.seq), timestamp=time.monotonic(), episode=1))
+        assert isinstance(robot.poll(1.0), L.Reset)
+        first_seq = robot.send_obs(np.zeros(84), step=0, robot_time=0.0, phase=0.0, first=True)
+
+        def cmd(seq):
+            return L.encode_cmd(token=tok, seq=seq, timestamp=time.monotonic(), episode=1, answers_seq=first_seq,
+                                action=np.zeros(4), force_N=np.zeros(2))
+
+        h.send(robot, cmd(0xFFFFFFF0))
+        assert robot.poll(0.05) is None and robot.counters["out_of_window"] == 1
+        for _ in range(3):
+            h.send(robot, cmd(next(h.seq)))
+            assert isinstance(robot.poll(1.0), L.Cmd)
+        assert robot.counters["cmds"] == 3 and robot.counters["out_of_order"] == 0
+    finally:
+        robot.close()
+        h.close()
+
+
+def test_sequence_numbers_wrap_on_both_sides():
+    """Both counters start 40 short of 2^32 and wrap to 1 during a lock-step exchange with 20 % loss: every
+    step completes with the commanded values and nothing is dropped as out of the window. Then the robot's
+    late-CMD rule is checked across its wrap by hand."""
+    robot = ToyRobot(lockstep=True)
+    robot.link._seq = 2**32 - 40  # its ACK is 2^32 - 39
+    proxy = F.FaultProxy(robot.address, F.FaultConfig(seed=1, loss=0.2, max_duration_s=60.0)).start()
+    host = host_for(proxy.address, cmd_resend_s=0.005, obs_timeout_s=1.0)
+    host._seq = 2**32 - 40
+    try:
+        host.connect(timeout=5.0)
+        obs = host.reset(timeout=5.0)
+        for k in range(1, 121):
+            a = np.full(4, (k % 7) / 7.0)
+            host.send_cmd(a, np.zeros(2), answers_seq=obs.seq)
+            nxt = host.recv_obs()
+            assert nxt is not None and nxt.step == k and host.transition_valid(obs, nxt), (k, nonzero(host.counters))
+            assert np.array_equal(nxt.obs[0:4], a.astype(np.float32))
+            obs = nxt
+        assert 0 < host._seq < 1000 and 0 < robot.link._seq < 1000  # both wrapped
+    finally:
+        host.close()
+        proxy.stop()
+        robot.stop()
+    hc, rc = host.counters, robot.link.counters
+    assert hc["out_of_window"] == rc["out_of_window"] == 0 and hc["cmds_resent"] > 0 and rc["late_cmd"] > 0
+    assert hc["commands_ignored"] == hc["safe_stops"] == hc["internal_errors"] == rc["internal_errors"] == 0
+    # a CMD answering the OBS before the robot's wrap is older than the one after it
+    link, h = L.RobotLink(LO, lockstep=True), RawHost()
+    try:
+        link._seq = 2**32 - 3
+        cmd = _raw_episode(link, h, nonce=5)
+
+        s0 = link.send_obs(np.zeros(84), step=0, robot_time=0.0, phase=0.0, first=True)
+        h.recv()
+        h.send(link, cmd(s0))
+        assert isinstance(link.poll(1.0), L.Cmd)
+        s1 = link.send_obs(np.ones(84), step=1, robot_time=0.05, phase=0.1)
+        assert (s0, s1) == (2**32 - 1, 1)
+        h.recv()
+        h.send(link, cmd(s0))  # the host missed step 1 and resends: late, so step 1 is sent again
+        assert link.poll(0.05) is None and link.counters["late_cmd"] == 1 and link.counters["duplicate_cmd"] == 0
+        again = h.recv()
+        assert again.step == 1 and again.seq == 2
+        h.send(link, cmd(again.seq))
+        assert isinstance(link.poll(1.0), L.Cmd)
+    finally:
+        link.close()
+        h.close()
+
+
+def test_robot_that_ignores_commands_is_stopped_and_rehandshaken(fake):
+    """A robot that keeps sending OBS but stops applying commands (its last_cmd_seq does not advance) is
+    stopped after cmd_stall_steps (5) such OBS in a row while the host keeps commanding: ESTOP
+    (COMMANDS_IGNORED), the episode ends, no transition is valid, and the next reset() handshakes."""
+    host, obs = connected_host_with_episode(fake)
+    assert host.config.cmd_stall_steps == 5
+    try:
+        ep = host.episode
+        # a lagging robot: four OBS without a newer command, then one reports the newest: no stop
+        cmd = host.send_cmd(np.zeros(4), np.zeros(2), obs.seq)
+        for step in range(1, 6):
+            fake.send_obs(ep, step, last_cmd_seq=cmd if step == 5 else 0)
+            nxt = host.recv_obs(timeout=1.0)
+            assert nxt is not None and nxt.step == step and host.transition_valid(obs, nxt) == (step == 5)
+            obs = nxt
+            if step < 5:
+                cmd = host.send_cmd(np.zeros(4), np.zeros(2), nxt.seq)
+        acked = nxt.last_cmd_seq
+        # OBS that the host did not command (no send_cmd in between) do not count
+        for step in range(6, 12):
+            fake.send_obs(ep, step, last_cmd_seq=acked)
+            assert host.recv_obs(timeout=1.0).step == step
+        # now it commands every step, and the robot goes on reporting the same old command
+        delivered = []
+        for step in range(12, 17):
+            prev = host.send_cmd(np.full(4, 0.5), np.zeros(2), obs.seq) and obs
+            fake.send_obs(ep, step, last_cmd_seq=acked)
+            nxt = host.recv_obs(timeout=1.0)
+            if nxt is None:
+                break
+            assert not host.transition_valid(prev, nxt)
+            delivered.append(nxt.step)
+            obs = nxt
+        assert delivered == [12, 13, 14, 15]  # the fifth is not delivered: the stop came instead
+        assert not host.episode_active and host.end_reason == "commands_ignored" and not host.connected
+        c = host.counters
+        assert c["commands_ignored"] == 1 and c["safe_stops"] == 1 and c["timeouts"] == 0
+        assert wait_until(lambda: len(fake.of_type(L.Estop)) == 3)
+        assert all(m.reason == L.Reason.COMMANDS_IGNORED and m.episode == ep for m in fake.of_type(L.Estop))
+        zero = fake.of_type(L.Cmd)[-1]
+        assert np.all(zero.action == 0) and zero.seq < fake.of_type(L.Estop)[0].seq
+        assert host.recv_obs(timeout=0.05) is None
+        hellos = fake.hellos
+        t = threading.Thread(target=lambda: host.reset(timeout=2.0))
+        t.start()  # the session was dropped: reset() handshakes first
+        assert wait_until(lambda: fake.hellos > hellos and fake.of_type(L.Reset)[-1].episode == ep + 1)
+        fake.send_obs(ep + 1, 0, first=True)
+        t.join()
+        assert host.episode_active and host.counters["sessions"] == 2
+    finally:
+        host.close()
+
+
+def _raw_episode(link, h, nonce):
+    """Handshake and RESET episode 1 on ``link`` from the raw host ``h``; returns ``cmd(answers_seq) -> bytes``."""
+    h.send(link, L.encode_hello(seq=next(h.seq), timestamp=time.monotonic(), nonce=nonce))
+    assert isinstance(link.poll(1.0), L.Hello)
+    tok = h.recv().token
+    h.send(link, L.encode_reset(token=tok, seq=next(h.seq), timestamp=time.monotonic(), episode=1))
+    assert isinstance(link.poll(1.0), L.Reset)
+
+    def cmd(answers):
+        return L.encode_cmd(token=tok, seq=next(h.seq), timestamp=time.monotonic(), episode=1,
+                            answers_seq=answers, action=np.zeros(4), force_N=np.zeros(2))
+
+    return cmd
+
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_robot_resends_the_terminating_obs(lockstep):
+    """A lost OBS with the terminated flag used to leave the host waiting for its timeout (the robot ignored
+    every later CMD). A CMD that answers an older OBS gets that OBS again; other CMDs after it are ignored."""
+    link, h = L.RobotLink(LO, lockstep=lockstep), RawHost()
+    try:
+        cmd = _raw_episode(link, h, nonce=6)
+
+        s0 = link.send_obs(np.zeros(84), step=0, robot_time=0.0, phase=0.0, first=True)
+        h.recv()
+        h.send(link, cmd(s0))
+        assert isinstance(link.poll(1.0), L.Cmd)
+        s1 = link.send_obs(np.ones(84), step=1, robot_time=0.05, phase=0.1, terminated=True)
+        assert h.recv().terminated and link.stopped  # suppose the host never got it
+        h.send(link, cmd(s0))  # its resend of the last command
+        assert link.poll(0.05) is None and link.counters["late_cmd"] == 1
+        again = h.recv()
+        assert again.terminated and again.step == 1 and again.seq > s1 and np.all(again.obs == 1)
+        h.send(link, cmd(again.seq))  # answers the terminating OBS itself: the episode is over
+        assert link.poll(0.05) is None and link.counters["cmd_after_stop"] == 1 and h.recv() is None
+    finally:
+        link.close()
+        h.close()
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -1044,3 +1272,42 @@ def test_fault_proxy_ensure_each_by_forces_every_enabled_fault():
     for k in ("dropped", "delayed", "held", "duplicated", "garbage", "wrong_token"):
         assert ps[k] == 1, (k, nonzero(ps))
     assert ps["foreign"] == 0, nonzero(ps)
+
+
+def test_fault_proxy_command_line_and_command_loss():
+    """``python -m lira_jax.quadruped.faults`` on a fixed port: HELLO, RESET and OBS pass, every CMD is
+    dropped (--cmd-loss 1), so the lock-step robot never answers and the host's safe stop ends the episode;
+    SIGINT prints the stats. Bad arguments exit 2 before binding anything."""
+    import json
+    import os
+    import signal
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    bad = subprocess.run([sys.executable, "-m", "lira_jax.quadruped.faults", "--robot", "10.0.0.1:5"], cwd=root,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "127.0.0.1:PORT" in bad.stderr
+    robot = ToyRobot(lockstep=True)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(LO)
+    port = s.getsockname()[1]
+    s.close()
+    proc = subprocess.Popen([sys.executable, "-m", "lira_jax.quadruped.faults", "--robot",
+                             f"127.0.0.1:{robot.address[1]}", "--port", str(port), "--cmd-loss", "1", "--duration",
+                             "60"], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    host = host_for(("127.0.0.1", port))
+    try:
+        assert proc.stdout.readline().startswith(f"fault proxy: 127.0.0.1:{port} -> ")
+        host.connect(timeout=5.0)
+        obs = host.reset(timeout=5.0)
+        assert obs is not None and obs.first
+        host.send_cmd(np.zeros(4), np.zeros(2), obs.seq)
+        assert host.recv_obs() is None and host.end_reason == "obs_timeout"
+    finally:
+        host.close()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+        robot.stop()
+    assert proc.returncode == 0, err
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["error"] is None and stats["stats"]["cmds_dropped"] >= 2 and stats["stats"]["forwarded_to_host"] >= 2
+    assert robot.link.counters["cmds"] == 0 and robot.link.counters["resets"] == 1

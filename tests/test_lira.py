@@ -170,6 +170,15 @@ def test_mask_semantics(shared):
         np.testing.assert_allclose(m1[k], m2[k], rtol=1e-5, atol=1e-6, err_msg=k)
     for x, y in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    # NaN and inf in the masked rows reach neither the update nor the guard: the same state as with the padding
+    poisoned = padded._replace(s=padded.s.at[25, 3].set(jnp.nan), r=padded.r.at[30].set(jnp.inf),
+                               d=padded.d.at[21].set(jnp.nan))
+    s4, m4 = step(st, poisoned)
+    assert float(m4["nonfinite"]) == 0 and float(m4["skipped"]) == 0 and int(s4.step) == 1
+    for x, y in zip(jax.tree.leaves((s2.params, s2.opt_state)), jax.tree.leaves((s4.params, s4.opt_state))):
+        np.testing.assert_array_equal(x, y)
+    for k in m2:
+        np.testing.assert_array_equal(m2[k], m4[k], err_msg=k)
     empty = padded._replace(mask=jnp.zeros(32, bool))
     s3, _ = step(st, empty)
     for x, y in zip(jax.tree.leaves((s3.params, s3.opt_state)), jax.tree.leaves((st.params, st.opt_state))):

@@ -95,7 +95,7 @@ def test_dot_algorithm_setting_reaches_every_dot_of_the_rollout(setup):
     """--matmul-precision BF16_BF16_F32_X6 (sweep.MATMUL_PRECISIONS) is set through jax_default_matmul_precision:
     every dot of the planner's mean rollout carries the ×6 bfloat16 algorithm (float32 accuracy on tensor cores),
     and the returns equal the float32 ones here (the CPU computes it in float32; the GPU's accuracy is measured by
-    scripts/bench_policy.py --precision BF16_BF16_F32_X6 --save-actions)."""
+    scripts/bench.py policy --precision BF16_BF16_F32_X6 --save-actions)."""
     wm, params, s, a, d = setup
     actions = jax.random.uniform(jax.random.key(7), (64, 12, 2), minval=-1, maxval=1)
     fn = jax.jit(lambda p, x, u: M.mean_rollout_return(wm, p, x, u))

@@ -48,11 +48,11 @@ def cli_matmul_precision():
 
 
 class Robot:
-    """The simulated robot served in a thread (lock-step, no initial joint noise: every episode starts
-    identically, so runs are reproducible whatever the robot's episode counter; the demo's smoothing
-    ema_alpha = 0.02, with which random strides do not end an episode within a few steps)."""
+    """The simulated robot served in a thread (lock-step unless ``mode="realtime"``, no initial joint noise:
+    every episode starts identically, so runs are reproducible whatever the robot's episode counter; the demo's
+    smoothing ema_alpha = 0.02, with which random strides do not end an episode within a few steps)."""
 
-    def __init__(self, **kw):
+    def __init__(self, mode="lockstep", **kw):
         from envs.quadruped_sim import QuadrupedConfig, serve
 
         self.stop = threading.Event()
@@ -65,7 +65,7 @@ class Robot:
             ready.set()
 
         def target():
-            self.stats = serve(port=0, mode="lockstep", seed=0, config=QuadrupedConfig(init_joint_noise=0.0, ema_alpha=0.02),
+            self.stats = serve(port=0, mode=mode, seed=0, config=QuadrupedConfig(init_joint_noise=0.0, ema_alpha=0.02),
                                stop=self.stop, on_ready=on_ready, **kw)
 
         self.thread = threading.Thread(target=target, daemon=True)
@@ -114,7 +114,7 @@ def _leaves(tree):
 
 @pytest.fixture(scope="module")
 def reference_run(loop, tmp_path_factory):
-    from lira_jax.train import read_jsonl
+    from lira_jax.runio import read_jsonl
 
     out = str(tmp_path_factory.mktemp("ref"))
     with Robot() as robot:
@@ -216,7 +216,7 @@ def test_resume_after_interruption_equals_uninterrupted(loop, reference_run, tmp
     metrics and the final parameters and buffer equal the uninterrupted run's."""
     from lira_jax.checkpoint import ConfigMismatchError
     from lira_jax.quadruped import host as H
-    from lira_jax.train import read_jsonl
+    from lira_jax.runio import read_jsonl
 
     ref_out, _, ref_rows, _ = reference_run
     out = str(tmp_path / "resumed")
@@ -255,7 +255,7 @@ def test_fault_injection_loop_survives_and_counts(loop, tmp_path):
     its observation, and the counters report the faults."""
     from lira_jax.quadruped import faults as F
     from lira_jax.quadruped import rewards as R
-    from lira_jax.train import read_jsonl
+    from lira_jax.runio import read_jsonl
 
     out = str(tmp_path / "faults")
     # max_duration_s (the proxy's safety stop; it is stopped below anyway) must outlast a cold compile of the
@@ -308,6 +308,66 @@ def test_fault_injection_loop_survives_and_counts(loop, tmp_path):
                                rtol=1e-5, atol=1e-6)
 
 
+def test_lockstep_episodes_complete_at_20_percent_loss_with_the_default_link_settings(loop, tmp_path):
+    """The CLI's link defaults (command resend 0.02 s, observation timeout 0.25 s: 12 resends fit) carry
+    lock-step episodes through 20 % loss each way: 8 episodes of 25 steps (no end at the reward clips) all end
+    at their length or when the robot falls, never in a safe stop, and every step's transition is valid."""
+    from lira_jax.quadruped import __main__ as cli
+    from lira_jax.quadruped import faults as F
+    from lira_jax.quadruped import link as L
+    from lira_jax.runio import read_jsonl
+
+    args, default = cli.build_parser().parse_args(["--robot", "127.0.0.1:1"]), L.HostLinkConfig()
+    assert (args.cmd_resend, args.obs_timeout, args.cmd_stall_steps) == (0.02, 0.25, 5) == (
+        default.cmd_resend_s, default.obs_timeout_s, default.cmd_stall_steps)
+    out = str(tmp_path / "loss20")
+    episodes, length = 8, 25
+    run = loop.replace(episodes=episodes, episode_length=length, terminate_on_clip=False, checkpoint_every=episodes)
+    with Robot() as robot:
+        # max_duration_s outlasts a cold compile of the loop (under -k this test compiles it)
+        proxy = F.FaultProxy(robot.address, F.FaultConfig(seed=7, loss=0.2, max_duration_s=900.0)).start()
+        try:
+            summary = run.run(proxy.address, out, handle_signals=False, bind=("127.0.0.1", 0))  # no link_config
+        finally:
+            proxy.stop()
+    ps = proxy.stats
+    assert proxy.error is None and ps["dropped"] >= 0.15 * (ps["from_host"] + ps["from_robot"]), ps
+    rows = read_jsonl(os.path.join(out, "metrics.jsonl"))
+    ends = [(r["steps"], r["end_reason"]) for r in rows]
+    info = f"{ends}\nhost {summary['link_counters']}\nproxy {ps}"
+    assert len(rows) == episodes and all(e in ("length", "robot_terminated") for _, e in ends), info
+    assert all(n == length for n, e in ends if e == "length") and sum(n for n, _ in ends) >= 4 * length, info
+    assert all(r["invalid_transitions"] == 0 and r["transitions"] == r["steps"] for r in rows), info
+    hc = summary["link_counters"]
+    assert hc.get("cmds_resent", 0) > 0 and hc.get("safe_stops", 0) == 0 and hc.get("sessions") == 1, info
+
+
+def test_realtime_robot_that_gets_no_commands_is_stopped(loop, tmp_path):
+    """The real-time robot keeps observing but no command reaches it (the proxy drops every CMD): after 5
+    observations in a row that report no newer command, the host stops (ESTOP COMMANDS_IGNORED) and the next
+    episode opens a new session. No transition is stored."""
+    from lira_jax.quadruped import faults as F
+    from lira_jax.runio import read_jsonl
+
+    out = str(tmp_path / "ignored")
+    run = loop.replace(episodes=2, lockstep=False, checkpoint_every=2)
+    with Robot(mode="realtime") as robot:
+        proxy = F.FaultProxy(robot.address, F.FaultConfig(cmd_loss=1.0, max_duration_s=900.0)).start()
+        try:
+            summary = run.run(proxy.address, out, handle_signals=False, bind=("127.0.0.1", 0))
+        finally:
+            proxy.stop()
+    rows = read_jsonl(os.path.join(out, "metrics.jsonl"))
+    hc, rs = summary["link_counters"], robot.stats
+    info = f"host {hc}\nrobot {rs}\nproxy {proxy.stats}"
+    # OBS 0 comes with the RESET; OBS 1-4 are delivered (steps), the fifth stall stops the episode
+    assert [(r["steps"], r["end_reason"], r["transitions"], r["invalid_transitions"]) for r in rows] == [
+        (4, "commands_ignored", 0, 4)] * 2, info
+    assert hc["commands_ignored"] == 2 and hc["safe_stops"] == 2 and hc["sessions"] == 2, info
+    assert summary["transitions"] == 0 and rs["estops"] == 2 and rs["link_counters"]["sessions"] == 2, info
+    assert proxy.stats["cmds_dropped"] >= 8 and rs["link_counters"].get("cmds", 0) == 0, info
+
+
 # --------------------------------------------------------------------------------------------------
 # The CLI
 # --------------------------------------------------------------------------------------------------
@@ -320,6 +380,10 @@ def test_cli_bad_arguments_exit_2_before_compiling(tmp_path, capsys, loop, refer
              ["--robot", "127.0.0.1:1", "--candidates", "6"], ["--robot", "127.0.0.1:1", "--condition", "full"],
              ["--robot", "127.0.0.1:1", "--obs-stats", str(tmp_path / "missing.json")],
              ["--robot", "127.0.0.1:1", "--send-margin-ms", "60"], ["--robot", "127.0.0.1:1", "--rho", "0"],
+             ["--robot", "127.0.0.1:1", "--cmd-resend", "0"], ["--robot", "127.0.0.1:1", "--cmd-resend", "nan"],
+             ["--robot", "127.0.0.1:1", "--cmd-resend", "0.3"],  # not below --obs-timeout 0.25
+             ["--robot", "127.0.0.1:1", "--obs-timeout", "0.01"],  # below the default --cmd-resend 0.02
+             ["--robot", "127.0.0.1:1", "--cmd-stall-steps", "-1"],
              ["--robot", "127.0.0.1:1", "--out", ref_out, *CLI_TINY],  # a checkpoint exists, no --resume
              ["--robot", "127.0.0.1:1", "--out", ref_out, "--resume", "--seed", "3", *CLI_TINY]]  # another config
     for argv in cases:
@@ -361,7 +425,7 @@ sys.exit(code)
 def test_cli_ctrl_c_resume_and_no_torch(loop, reference_run, tmp_path):
     """The CLI in a subprocess (nothing tries to import torch): SIGINT after two episodes -> ESTOP, exit 130,
     checkpoint of the last complete episode; --resume finishes the run."""
-    from lira_jax.train import read_jsonl
+    from lira_jax.runio import read_jsonl
 
     out = str(tmp_path / "cli")
     port = _free_port()

@@ -1,4 +1,4 @@
-"""scripts/reproduction_report.py: the claim verdicts follow the rules printed next to them (issue 6)."""
+"""scripts/reproduction_report.py: the claim verdicts follow the rules printed next to them."""
 import importlib.util
 import os
 
@@ -74,7 +74,7 @@ def test_a_task_without_all_three_methods_is_no_comparison_and_an_untrained_meth
     ev = {name: (evidence, verdict) for name, evidence, verdict, _ in rr.claims(runs)}
     evidence, verdict = ev["Proposal has the best eq:metric on all three tasks, with the smallest spread"]
     assert "tail4" not in evidence and verdict.endswith("(only 1 of 3 tasks have all three methods)")
-    table = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read().split("## ")[1]
+    table = open(rr.write(runs, str(tmp_path / "R.md"))).read().split("## ")[1]
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in table.splitlines()
             if line.startswith("| nominal") or line.startswith("| full") or line.startswith("| proposal")}
     assert rows["nominal"][6].strip(" |") == "not run"  # tail4 ours: never trained
@@ -126,12 +126,12 @@ def test_per_condition_runs_of_one_task_merge_and_a_repeated_condition_is_refuse
     # trained, not evaluated: the compute table takes its wall time from the commands that trained it
     with open(tmp_path / "tail4n" / "tail4" / "main" / "invocations.jsonl", "w") as f:
         f.write('{"wall_s": 700.0, "device": "NVIDIA H200", "platform": "gpu", "time": "2026-12-20T14:00:00"}\n')
-    out = rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))
+    out = rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"))
     assert "| tail4 | nominal | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in open(out).read()
     # a second such group, trained on another machine: a row of its own, not one row summing both
     with open(tmp_path / "tail4p" / "tail4" / "main" / "invocations.jsonl", "w") as f:
         f.write('{"wall_s": 5000.0, "device": "cpu", "platform": "cpu", "time": "2026-12-20T15:00:00"}\n')
-    text = open(rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    text = open(rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"))).read()
     assert "| tail4 | nominal | NVIDIA H200 | 2 | 3 | 700 | not yet evaluated |" in text
     assert "| tail4 | proposal | cpu | 2 | 3 | 5000 | not yet evaluated |" in text
     assert "700 s of GPU time and 5000 s of CPU time" in text
@@ -155,7 +155,7 @@ def test_an_ablation_run_on_another_machine_is_labelled_and_its_cpu_time_counted
     assert evidence.startswith("Tail3 no_rnf (1 seed, cpu): final λ 0.600, final gap 1.50")
     assert verdict == "does not hold"  # λ 0.6 < 0.9 and the gap 1.5 is not above ρ
     assert rr._source(runs["tail3"], "proposal") == "3 seeds, NVIDIA H100 80GB HBM3"
-    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    text = open(rr.write(runs, str(tmp_path / "R.md"))).read()
     assert "Total: 900 s of GPU time and 4000 s of CPU time in these runs (commands that ran at the same" in text
 
 
@@ -174,7 +174,7 @@ def test_runs_that_shared_a_card_at_the_same_time_count_once_in_the_total(tmp_pa
                 f.write(json.dumps(dict(wall_s=wall, device="NVIDIA H100 80GB HBM3", platform="gpu", time=t)) + "\n")
     runs = rr.load_runs([str(a), str(b)])
     assert rr.machine_time(runs) == {"gpu": pytest.approx(900.0)}
-    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    text = open(rr.write(runs, str(tmp_path / "R.md"))).read()
     assert "Total: 900 s of GPU time in these runs" in text
     assert "| 800 | not run (its own claim reads training only) |" in text  # each row keeps its own wall time
     # evaluated: b's eval.json says 900 s of training (its invocations, counted already) and 60 s of testing
@@ -213,7 +213,7 @@ def test_an_earlier_sample_is_in_the_compute_table_and_total_but_not_in_the_clai
     runs, earlier = rr.load_runs([str(now)]), rr.load_runs([str(first)])
     with pytest.raises(SystemExit, match="already come from"):  # as runs of the claims they would clash
         rr.load_runs([str(now), str(first)])
-    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"), earlier)).read()
+    text = open(rr.write(runs, str(tmp_path / "R.md"), earlier)).read()
     assert "| tail3 | no_rnf (earlier sample, not in the claims) | NVIDIA H200 | 1 | 10 | 700 | not tested |" in text
     assert "Total: 1100 s of GPU time" in text  # its time counts
     assert f"in the compute table only: `{first}` (tail3)" in text
@@ -222,7 +222,7 @@ def test_an_earlier_sample_is_in_the_compute_table_and_total_but_not_in_the_clai
         rr.check_earlier(runs, earlier, [str(now)], [str(now) + "/"])
     with pytest.raises(SystemExit, match="no_rnf not in --runs"):
         rr.check_earlier({}, earlier, [], [str(first)])
-    alone = open(rr.write(runs, str(tmp_path / "R2.md"), str(tmp_path / "no_notes.md"))).read()
+    alone = open(rr.write(runs, str(tmp_path / "R2.md"))).read()
     assert alone.split("## Compute")[0] == text.split("## Compute")[0].replace(
         f"Earlier samples of the same protocol, in the compute table only: `{first}` (tail3)\n\n", "")
 
@@ -286,8 +286,7 @@ def test_compute_table_names_each_rows_conditions_and_a_training_only_no_hrg_gro
     _write_group(str(hrg), "tail3", "no_hrg", seeds=1, episodes=10)  # trained with --no-eval: no eval.json
     with open(hrg / "invocations.jsonl", "w") as f:
         f.write('{"wall_s": 900.0, "device": "cpu", "platform": "cpu", "time": "2026-12-22T04:00:00"}\n')
-    text = open(rr.write(rr.load_runs(dirs + [str(tmp_path / "cpu2" / "tail3")]), str(tmp_path / "R.md"),
-                         str(tmp_path / "no_notes.md"))).read()
+    text = open(rr.write(rr.load_runs(dirs + [str(tmp_path / "cpu2" / "tail3")]), str(tmp_path / "R.md"))).read()
     compute = text[text.index("## Compute"):]
     assert "| task | conditions | device |" in compute
     assert "| tail3 | nominal, full, proposal |" in compute and "| tail3 | no_lira |" in compute
@@ -307,7 +306,7 @@ def test_an_ablation_beside_the_main_run_does_not_move_table_performance(tmp_pat
     assert all(together[c][0] < main_only[c][0] - 100 for c in main_only)
     assert t3["summary"]["stats"]["no_lira"]["nominal"][0] == 400  # its test returns are still reported
     assert set(t3["ablation_summary"]["metric_stats"]) == {"proposal", "no_lira"}
-    text = open(rr.write({"tail3": t3}, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    text = open(rr.write({"tail3": t3}, str(tmp_path / "R.md"))).read()
     assert "| no_lira | 1 seed | 400 | 20 | 10 |" in text
 
 
@@ -425,7 +424,7 @@ def test_a_test_with_a_changed_planner_is_reported_beside_the_papers_and_moves_n
     v = runs["tail3"]["variants"]["eval_planner-warm_start_ratio-1.0.json"]
     assert v["summary"]["stats"]["proposal"]["nominal"][0] == pytest.approx(
         runs["tail3"]["summary"]["stats"]["proposal"]["nominal"][0] + 100)
-    text = open(rr.write(runs, str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    text = open(rr.write(runs, str(tmp_path / "R.md"))).read()
     assert "## Tests with a changed planner" in text and "**tail3**, test with warm_start_ratio = 1.0" in text
     assert text.index("## Tests with a changed planner") < text.index("## Claims")
     assert "| proposal | 150 ± 12 → 250 ± 12 |" in text
@@ -434,5 +433,5 @@ def test_a_test_with_a_changed_planner_is_reported_beside_the_papers_and_moves_n
     assert "Total: 70 s of GPU time" in text
     # without such a file there is no such section
     os.remove(main / "eval_planner-warm_start_ratio-1.0.json")
-    text = open(rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"), str(tmp_path / "no_notes.md"))).read()
+    text = open(rr.write(rr.load_runs(dirs), str(tmp_path / "R.md"))).read()
     assert "changed planner" not in text

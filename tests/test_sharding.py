@@ -1,4 +1,4 @@
-"""The agent axis sharded over several devices gives the same results as one device (issue 8).
+"""The agent axis sharded over several devices gives the same results as one device .
 
 Runs in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (4 CPU devices): the
 smoke preset with 4 agents (2 conditions × 2 seeds), once with ``--devices 4`` and once with
@@ -17,15 +17,15 @@ SCRIPT = r'''
 import json, os, sys
 import jax, numpy as np
 assert len(jax.devices()) == 4, jax.devices()
-from lira_jax import sweep, train
+from lira_jax import runio, sweep
 out = sys.argv[1]
 res = {}
 for n in ("4", "1"):
     args = sweep.parse_args(["--preset", "smoke", "--conditions", "nominal,proposal", "--seeds", "2",
                              "--episodes", "2", "--out", os.path.join(out, n), "--devices", n,
-                             "--no-progress", "--no-report"])
-    summary = sweep.run(sweep.resolve(args), resume=False, progress=False, do_report=False)
-    rows = train.read_jsonl(os.path.join(out, n, "tail3", "main", "metrics.jsonl"))
+                             "--no-progress"])
+    summary = sweep.run(args.config, resume=False, progress=False, do_report=False, log=None)
+    rows = runio.read_jsonl(os.path.join(out, n, "tail3", "main", "metrics.jsonl"))
     keep = ("score", "l_m", "l_a", "gap", "lambda", "gamma", "kl", "dscale", "train_steps")
     ev = json.load(open(os.path.join(out, n, "tail3", "main", "eval.json")))
     res[n] = {"rows": [{k: r[k] for k in keep} for r in rows], "eval": ev["returns"],

@@ -411,3 +411,26 @@ def test_gymnasium_render_rgb_array():
     assert "RENDER_OK" in out.stdout, (
         "offscreen rendering failed (headless Linux needs MUJOCO_GL=egl and "
         "`apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri`):\n" + out.stderr[-3000:])
+
+
+def test_gymnasium_check_env_passes_headless_with_mujoco_gl_unset():
+    """On a display-less machine with MUJOCO_GL unset, ``import envs`` chooses EGL, so Gymnasium's checker (which
+    renders an rgb_array env) passes without the user knowing about MuJoCo's GL backends; nothing is printed at exit."""
+    code = """
+import gymnasium, envs
+from gymnasium.utils.env_checker import check_env
+for kw in ({"render_mode": "rgb_array", "width": 64, "height": 48}, {}):
+    env = gymnasium.make("lira/WormTail3-v0", **kw)
+    check_env(env.unwrapped)
+    if kw:
+        env.reset(seed=0)
+        assert env.render().shape == (48, 64, 3)
+print("CHECKED", __import__("os").environ["MUJOCO_GL"])
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY")}
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "CHECKED egl" in proc.stdout
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr[-2000:]

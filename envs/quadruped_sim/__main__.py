@@ -32,8 +32,7 @@ def main(argv=None) -> int:
         config = QuadrupedConfig(sensor_noise_scale=a.sensor_noise)
         from .server import serve
 
-        # Ctrl-C / SIGTERM end the loop through its stop event (explicit handlers: a process started in the
-        # background inherits SIGINT ignored, and Python then raises no KeyboardInterrupt)
+        # explicit handlers: a process started in the background inherits SIGINT ignored (no KeyboardInterrupt)
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())

@@ -108,8 +108,7 @@ def leg_state(config: QuadrupedConfig, q: np.ndarray, dq: np.ndarray, tau: np.nd
     jac = leg_jacobian(q, l1, l2)
     pos = hip_positions(config) + leg_fk(q, l1, l2)
     vel = np.einsum("lij,lj->li", jac, dq)
-    # τ = J^T f for a foot exerting f: f = J^{-T} τ, as damped least squares f = (J J^T + ε² I)^{-1} J τ
-    # (ε = 1 mm: no effect while the knee is bent, finite when a fall straightens a leg)
+    # f = J^{-T} τ as damped least squares (J J^T + ε² I)^{-1} J τ: ε = 1 mm keeps a straightened leg finite
     jjt = np.einsum("lij,lkj->lik", jac, jac) + (1e-3 ** 2) * np.eye(3)
     force = np.linalg.solve(jjt, np.einsum("lij,lj->li", jac, tau)[..., None])[..., 0]
     return LegState(pos, vel, force)

@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from lira_jax import checks
+
 SHAPES = ("pulse", "rotating")
 
 
@@ -44,15 +46,12 @@ class PeriodicForce:
     start_s: float = 0.0
 
     def __post_init__(self):
-        if not (isinstance(self.amplitude_n, (int, float)) and 0 <= self.amplitude_n <= 150.0):
-            raise ValueError(f"PeriodicForce.amplitude_n: got {self.amplitude_n!r}; allowed: 0..150 N "
-                             "(the robot clips the virtual force to ±150 N)")
-        if not (isinstance(self.period_s, (int, float)) and self.period_s > 0):
-            raise ValueError(f"PeriodicForce.period_s: got {self.period_s!r}; allowed: a positive number")
-        if self.shape not in SHAPES:
-            raise ValueError(f"PeriodicForce.shape: got {self.shape!r}; allowed: one of {SHAPES}")
-        if len(self.directions_deg) < 1:
-            raise ValueError("PeriodicForce.directions_deg: got an empty sequence; allowed: >= 1 angle")
+        need = checks.fields(self)
+        need(checks.is_real(self.amplitude_n, 0.0, 150.0), "amplitude_n",
+             "0..150 N (the robot clips the virtual force to ±150 N)")
+        need(checks.is_real(self.period_s, finite=False) and self.period_s > 0, "period_s", "a positive number")
+        need(self.shape in SHAPES, "shape", f"one of {SHAPES}")
+        need(len(self.directions_deg) >= 1, "directions_deg", ">= 1 angle")
 
     @property
     def cycle_s(self) -> float:

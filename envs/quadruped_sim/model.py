@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 import numpy as np
+
+from lira_jax import checks
 
 LEGS = ("FL", "FR", "RL", "RR")
 JOINTS = ("abduction", "flexion", "knee")
@@ -30,11 +31,6 @@ LEG_SIGNS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
 #: trot: the diagonal pairs FL+RR and FR+RL alternate (phase offsets as fractions of the gait cycle)
 TROT_OFFSETS = np.array([0.0, 0.5, 0.5, 0.0])
 MODES = ("realtime", "lockstep")
-
-
-def _check(cond: bool, field: str, given: Any, allowed: str) -> None:
-    if not cond:
-        raise ValueError(f"QuadrupedConfig.{field}: got {given!r}; allowed: {allowed}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,39 +91,37 @@ class QuadrupedConfig:
     sensor_noise_scale: float = 0.0   # x nominal sensor noise stds (0 = noiseless); see SENSOR_NOISE
 
     def __post_init__(self):
+        need = checks.fields(self)
         for name in ("torso_mass", "hip_mass", "thigh_mass", "shank_mass", "foot_mass", "hip_x", "hip_y",
                      "thigh_length", "shank_length", "foot_radius", "kp", "torque_limit",
                      "physics_timestep", "control_timestep", "step_period", "max_lift", "stand_height",
                      "stiffness_z", "damping", "max_force", "fall_height", "field_radius",
                      "watchdog_timeout"):
             v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and v > 0, name, v, "a positive number")
+            need(checks.is_real(v, finite=False) and v > 0, name, "a positive number")
         for name in ("kv", "joint_armature", "joint_damping", "friction", "min_lift", "settle_time",
                      "init_joint_noise", "sensor_noise_scale"):
-            v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and v >= 0, name, v, "a number >= 0")
-        _check(isinstance(self.ticks_per_command, int) and self.ticks_per_command >= 1,
-               "ticks_per_command", self.ticks_per_command, "an int >= 1")
+            need(checks.is_real(getattr(self, name), 0.0, finite=False), name, "a number >= 0")
+        need(checks.is_int(self.ticks_per_command, 1), "ticks_per_command", "an integer >= 1")
         substeps = self.control_timestep / self.physics_timestep
-        _check(abs(substeps - round(substeps)) < 1e-9 and round(substeps) >= 1, "physics_timestep",
-               self.physics_timestep, "control_timestep / an integer")
-        _check(len(self.torso_half_size) == 3 and all(v > 0 for v in self.torso_half_size),
-               "torso_half_size", self.torso_half_size, "three positive half sizes")
-        _check(len(self.max_stride) == 2 and all(v > 0 for v in self.max_stride), "max_stride",
-               self.max_stride, "two positive lengths (x, y) in m")
+        need(abs(substeps - round(substeps)) < 1e-9 and round(substeps) >= 1, "physics_timestep",
+             "control_timestep / an integer")
+        need(len(self.torso_half_size) == 3 and all(v > 0 for v in self.torso_half_size), "torso_half_size",
+             "three positive half sizes")
+        need(len(self.max_stride) == 2 and all(v > 0 for v in self.max_stride), "max_stride",
+             "two positive lengths (x, y) in m")
         lo, hi = self.stiffness_range
-        _check(0 < lo <= hi, "stiffness_range", self.stiffness_range, "0 < low <= high (N/m)")
-        _check(0 <= self.dead_zone < 1, "dead_zone", self.dead_zone, "0 <= dead_zone < 1")
-        _check(self.min_lift <= self.max_lift, "min_lift", self.min_lift, "<= max_lift")
-        _check(0 < self.ema_alpha <= 1, "ema_alpha", self.ema_alpha, "0 < alpha <= 1")
-        _check(0 < self.fall_tilt_deg < 90, "fall_tilt_deg", self.fall_tilt_deg, "0 < deg < 90")
+        need(0 < lo <= hi, "stiffness_range", "0 < low <= high (N/m)")
+        need(0 <= self.dead_zone < 1, "dead_zone", "0 <= dead_zone < 1")
+        need(self.min_lift <= self.max_lift, "min_lift", "<= max_lift")
+        need(0 < self.ema_alpha <= 1, "ema_alpha", "0 < alpha <= 1")
+        need(0 < self.fall_tilt_deg < 90, "fall_tilt_deg", "0 < deg < 90")
         lo, hi = self.knee_range
-        _check(-math.pi < lo < hi < 0, "knee_range", self.knee_range, "-pi < low < high < 0")
+        need(-math.pi < lo < hi < 0, "knee_range", "-pi < low < high < 0")
         reach = self.thigh_length + self.shank_length
-        _check(self.stand_height < 0.95 * reach, "stand_height", self.stand_height,
-               f"< 0.95 (thigh + shank) = {0.95 * reach:.3f} m")
-        _check(self.stand_height + self.foot_radius > self.torso_half_size[2] + 0.05, "stand_height",
-               self.stand_height, "high enough that the torso clears the floor by 5 cm")
+        need(self.stand_height < 0.95 * reach, "stand_height", f"< 0.95 (thigh + shank) = {0.95 * reach:.3f} m")
+        need(self.stand_height + self.foot_radius > self.torso_half_size[2] + 0.05, "stand_height",
+             "high enough that the torso clears the floor by 5 cm")
 
     # -- derived --
     @property

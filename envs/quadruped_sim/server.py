@@ -26,6 +26,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from lira_jax import checks
+
 from .model import MODES, QuadrupedConfig
 from .sim import QuadrupedSim
 
@@ -61,12 +63,10 @@ def serve(port: Optional[int] = None, *, host: str = "127.0.0.1", mode: str = "r
       allowed_hosts: IPv4 addresses allowed to open a session (None: any).
       log: a function taking one line of text (e.g. ``print``), or None for silence.
     """
-    if mode not in MODES:
-        raise ValueError(f"serve: mode={mode!r}; allowed: one of {MODES}")
-    if duration_s is not None and not duration_s > 0:
-        raise ValueError(f"serve: duration_s={duration_s!r}; allowed: None or > 0")
-    if restart_after_steps is not None and not (isinstance(restart_after_steps, int) and restart_after_steps >= 1):
-        raise ValueError(f"serve: restart_after_steps={restart_after_steps!r}; allowed: None or an int >= 1")
+    checks.require(mode in MODES, "serve", "mode", mode, f"one of {MODES}")
+    checks.require(duration_s is None or duration_s > 0, "serve", "duration_s", duration_s, "None or > 0 (s)")
+    checks.require(restart_after_steps is None or (isinstance(restart_after_steps, int) and restart_after_steps >= 1),
+                   "serve", "restart_after_steps", restart_after_steps, "None or an integer >= 1")
     link_mod = _link_module()
     cfg = config if config is not None else QuadrupedConfig()
     sim = QuadrupedSim(seed=seed, config=cfg)

@@ -1,4 +1,5 @@
-"""Fault-injection UDP proxy for testing the link (``lira_jax.quadruped.link``) on one machine.
+"""Fault-injection UDP proxy for testing the link (``lira_jax.quadruped.link``) on one machine
+(docs/link_protocol.md §9).
 
 The proxy sits between a :class:`~lira_jax.quadruped.link.HostLink` and a robot (a
 :class:`~lira_jax.quadruped.link.RobotLink`, e.g. ``envs.quadruped_sim``)::
@@ -11,8 +12,9 @@ spikes, duplicates, reordering, garbage datagrams (random bytes, truncations, bi
 magic/version/type/length/payload/CRC, NaN payloads — all sent from the proxy's legitimate addresses, so
 they reach the decoders), copies re-framed with a wrong session token, a *foreign sender* (a third socket
 spraying copies of genuine packets, with their real or a wrong token, at both ends from an address neither
-end has configured), and a simulated robot restart (the ``on_restart`` callback, called once, e.g. to make
-the simulated robot call ``RobotLink.restart()`` mid-episode so that its session token changes).
+end has configured), one-way command loss (``cmd_loss``: the robot keeps observing but gets no CMD), and a
+simulated robot restart (the ``on_restart`` callback, called once, e.g. to make the simulated robot call
+``RobotLink.restart()`` mid-episode so that its session token changes).
 
 Safety: loopback only. Every socket binds 127.0.0.1, the robot address must be 127.0.0.1, and every send
 is checked to go to 127.0.0.1. The thread stops by itself after ``max_duration_s`` or ``max_packets``.
@@ -24,6 +26,9 @@ Decisions come from ``random.Random(seed)`` in arrival order (the thread timing 
         host = HostLink(proxy.address, bind=("127.0.0.1", 0))
         ...
     print(proxy.stats)
+
+As a process (``main``): ``python -m lira_jax.quadruped.faults --robot 127.0.0.1:47211 --port 47300 --loss 0.2``,
+then point the host at 127.0.0.1:47300.
 """
 from __future__ import annotations
 
@@ -37,8 +42,9 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Dict, Optional, Tuple
 
-from lira_jax.quadruped.link import (CRC_SIZE, HEADER, HEADER_SIZE, MAX_DATAGRAM, PROTOCOL_VERSION, MsgType,
-                                     pack_frame)
+from lira_jax import checks
+from lira_jax.quadruped.link.codec import (CRC_SIZE, HEADER, HEADER_SIZE, MAX_DATAGRAM, PROTOCOL_VERSION, MsgType,
+                                           pack_frame)
 
 LOOPBACK = "127.0.0.1"
 
@@ -49,10 +55,16 @@ GARBAGE_KINDS = ("random", "truncated", "bit_flip", "oversized", "bad_magic", "b
 
 @dataclass(frozen=True)
 class FaultConfig:
-    """Fault probabilities (per forwarded datagram, both directions) and the proxy's bounds."""
+    """Fault probabilities (per forwarded datagram, both directions) and the proxy's bounds.
+
+    ``ensure_each_by``: from that many datagrams (both directions) on, a fault whose probability is > 0 and
+    that has not happened yet is forced; its own draw is still made, so a run stays reproducible in arrival
+    order. None: faults are purely random, and a short run may see none of a rare one.
+    """
 
     seed: int = 0
     loss: float = 0.0
+    cmd_loss: float = 0.0  # drop a host->robot CMD (on top of loss; 1.0: a robot that observes but gets no command)
     delay_spike_prob: float = 0.0
     delay_spike_s: Tuple[float, float] = (0.05, 0.3)
     duplicate_prob: float = 0.0
@@ -66,45 +78,32 @@ class FaultConfig:
     restart_after_packets: Optional[int] = None  # ... or after this many host->robot datagrams
     max_packets: int = 100_000  # datagrams received + injected; the thread stops after that
     max_duration_s: float = 120.0
-    # every fault whose probability is > 0 happens at least once by the time this many datagrams have arrived
-    # (both directions): from that datagram on, a fault that has not happened yet is forced (its own draw is
-    # still made, so runs stay seeded and reproducible in arrival order). None: faults are purely random, and a
-    # short run may see none of a rare one.
-    ensure_each_by: Optional[int] = None
+    ensure_each_by: Optional[int] = None  # force every enabled fault once by this many datagrams (None: off)
 
     def __post_init__(self):
-        for name in ("loss", "delay_spike_prob", "duplicate_prob", "reorder_prob", "garbage_prob",
+        need = checks.fields(self)
+        for name in ("loss", "cmd_loss", "delay_spike_prob", "duplicate_prob", "reorder_prob", "garbage_prob",
                      "wrong_token_prob", "foreign_prob"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-                raise ValueError(f"FaultConfig.{name} must be a probability in [0, 1], got {v!r}")
+            need(checks.is_real(getattr(self, name), 0.0, 1.0), name, "a probability in [0, 1]")
         for name in ("delay_spike_s", "duplicate_delay_s"):
             v = getattr(self, name)
-            if not (isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)
-                    and 0.0 <= v[0] <= v[1] <= 10.0):
-                raise ValueError(f"FaultConfig.{name} must be a (low, high) tuple with 0 <= low <= high <= 10 s, "
-                                 f"got {v!r}")
-        if not (isinstance(self.reorder_hold_s, (int, float)) and 0.0 < self.reorder_hold_s <= 10.0):
-            raise ValueError(f"FaultConfig.reorder_hold_s must be in (0, 10] s, got {self.reorder_hold_s!r}")
-        if self.restart_after_s is not None and not (isinstance(self.restart_after_s, (int, float))
-                                                     and self.restart_after_s >= 0):
-            raise ValueError(f"FaultConfig.restart_after_s must be None or >= 0, got {self.restart_after_s!r}")
-        if self.restart_after_packets is not None and not (isinstance(self.restart_after_packets, int)
-                                                           and self.restart_after_packets >= 0):
-            raise ValueError(f"FaultConfig.restart_after_packets must be None or an int >= 0, "
-                             f"got {self.restart_after_packets!r}")
-        if not (isinstance(self.max_packets, int) and self.max_packets >= 1):
-            raise ValueError(f"FaultConfig.max_packets must be an int >= 1, got {self.max_packets!r}")
-        if not (isinstance(self.max_duration_s, (int, float)) and 0 < self.max_duration_s <= 3600):
-            raise ValueError(f"FaultConfig.max_duration_s must be in (0, 3600] s, got {self.max_duration_s!r}")
-        if self.ensure_each_by is not None and not (isinstance(self.ensure_each_by, int)
-                                                    and not isinstance(self.ensure_each_by, bool)
-                                                    and self.ensure_each_by >= 1):
-            raise ValueError(f"FaultConfig.ensure_each_by must be None or an int >= 1 (datagrams), "
-                             f"got {self.ensure_each_by!r}")
+            need(isinstance(v, tuple) and len(v) == 2 and all(checks.is_real(x) for x in v)
+                 and 0.0 <= v[0] <= v[1] <= 10.0, name, "a (low, high) tuple with 0 <= low <= high <= 10 (s)")
+        need(checks.is_real(self.reorder_hold_s, hi=10.0) and self.reorder_hold_s > 0, "reorder_hold_s",
+             "a number in (0, 10] (s)")
+        need(self.restart_after_s is None or checks.is_real(self.restart_after_s, 0.0, finite=False),
+             "restart_after_s", "None or a number >= 0 (s)")
+        need(self.restart_after_packets is None or checks.is_int(self.restart_after_packets, 0),
+             "restart_after_packets", "None or an integer >= 0")
+        need(checks.is_int(self.max_packets, 1), "max_packets", "an integer >= 1")
+        need(checks.is_real(self.max_duration_s, hi=3600.0) and self.max_duration_s > 0, "max_duration_s",
+             "a number in (0, 3600] (s)")
+        need(self.ensure_each_by is None or checks.is_int(self.ensure_each_by, 1), "ensure_each_by",
+             "None or an integer >= 1 (datagrams)")
 
 
-_STATS = ("from_host", "from_robot", "forwarded_to_robot", "forwarded_to_host", "dropped", "delayed", "held",
+_STATS = ("from_host", "from_robot", "forwarded_to_robot", "forwarded_to_host", "dropped", "cmds_dropped", "delayed",
+          "held",
           "reordered", "duplicated", "garbage", "wrong_token", "foreign", "restarts", "ignored", "foreign_replies",
           "send_errors") + tuple(f"garbage_{k}" for k in GARBAGE_KINDS)
 
@@ -118,10 +117,14 @@ def _require_loopback(addr: Tuple[str, int], what: str) -> Tuple[str, int]:
     return ip, int(port)
 
 
-def _loopback_socket() -> socket.socket:
+def _loopback_socket(port: int = 0) -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind((LOOPBACK, 0))
-    s.setblocking(False)
+    try:
+        s.bind((LOOPBACK, port))
+        s.setblocking(False)
+    except BaseException:
+        s.close()
+        raise
     return s
 
 
@@ -129,12 +132,13 @@ class FaultProxy:
     """A lossy, misbehaving UDP path between a host and a robot on 127.0.0.1 (see the module docstring)."""
 
     def __init__(self, robot_addr: Tuple[str, int], config: Optional[FaultConfig] = None, *,
-                 on_restart: Optional[Callable[[], None]] = None) -> None:
+                 on_restart: Optional[Callable[[], None]] = None, port: int = 0) -> None:
         self.config = config if config is not None else FaultConfig()
         self.robot_addr = _require_loopback(robot_addr, "robot address")
         self._on_restart = on_restart
         self._rng = random.Random(self.config.seed)
-        self._host_sock = _loopback_socket()  # the host sends here (its "robot address")
+        checks.require(checks.is_int(port, 0, 65535), "FaultProxy", "port", port, "an integer in [0, 65535] (0: any)")
+        self._host_sock = _loopback_socket(port)  # the host sends here (its "robot address")
         self._robot_sock = _loopback_socket()  # the robot sees the host at this address
         self._foreign_sock = _loopback_socket()  # an address nobody configured
         self._host_addr: Optional[Tuple[str, int]] = None
@@ -317,6 +321,11 @@ class FaultProxy:
         if hit(cfg.loss, "dropped"):
             self._count("dropped")
             return
+        # drawn only when enabled, so that the other faults of a seed stay what they were
+        if (cfg.cmd_loss > 0.0 and direction == "to_robot" and len(data) > 5 and data[5] == MsgType.CMD
+                and hit(cfg.cmd_loss, "cmds_dropped")):
+            self._count("cmds_dropped")
+            return
         delay = 0.0
         if hit(cfg.delay_spike_prob, "delayed"):
             delay = r.uniform(*cfg.delay_spike_s)
@@ -390,4 +399,67 @@ class FaultProxy:
         return pack_frame(mtype, payload, **h)
 
 
-__all__ = ["LOOPBACK", "GARBAGE_KINDS", "FaultConfig", "FaultProxy"]
+#: FaultConfig probabilities the command line sets (``--loss``, ``--cmd-loss``, ``--delay-spike-prob``, ...).
+_CLI_PROBABILITIES = ("loss", "cmd_loss", "delay_spike_prob", "duplicate_prob", "reorder_prob", "garbage_prob",
+                      "wrong_token_prob", "foreign_prob")
+
+
+def main(argv=None) -> int:
+    """``python -m lira_jax.quadruped.faults --robot 127.0.0.1:PORT [--port P] [--loss X] ...``: the proxy as a
+    process (e.g. between ``python -m lira_jax.quadruped`` and ``python -m envs.quadruped_sim``) until Ctrl-C,
+    SIGTERM or ``--duration``; prints its address when ready and its stats as one JSON line at the end.
+    Exit codes: 0 done, 1 the proxy's thread failed, 2 bad arguments (nothing bound)."""
+    import argparse
+    import json
+    import signal
+    import sys
+
+    def robot(text: str):
+        host, sep, port = text.rpartition(":")
+        if not sep or host != LOOPBACK:
+            raise ValueError(text)
+        return host, int(port)
+
+    p = argparse.ArgumentParser(prog="python -m lira_jax.quadruped.faults",
+                                description="fault-injecting UDP proxy between a host and a robot on loopback "
+                                            "(docs/link_protocol.md §9)")
+    p.add_argument("--robot", required=True, help=f"the robot's {LOOPBACK}:PORT",
+                   type=checks.arg("--robot", robot, lambda a: 1 <= a[1] <= 65535,
+                                   f"{LOOPBACK}:PORT, PORT in 1..65535"))
+    p.add_argument("--port", type=checks.arg("--port", int, lambda v: 0 <= v <= 65535, "an integer in [0, 65535]"),
+                   default=0, help="UDP port the host sends to (default 0: any free one, printed)")
+    p.add_argument("--seed", type=checks.int_arg("--seed", 0), default=0)
+    for name in _CLI_PROBABILITIES:
+        flag = "--" + name.replace("_", "-")
+        p.add_argument(flag, type=checks.arg(flag, float, lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]"),
+                       default=0.0)
+    p.add_argument("--duration", type=checks.seconds_arg("--duration"), default=3600.0,
+                   help="stop after this many seconds (default and maximum 3600)")
+    try:
+        a = p.parse_args(argv)
+    except SystemExit as e:
+        return int(e.code or 0)
+    try:
+        cfg = FaultConfig(seed=a.seed, max_duration_s=a.duration, max_packets=10**9,
+                          **{name: getattr(a, name) for name in _CLI_PROBABILITIES})
+        proxy = FaultProxy(a.robot, cfg, port=a.port)
+    except (ValueError, OSError) as err:
+        print(f"{p.prog}: error: {err}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # explicit: a background process inherits SIGINT ignored
+        signal.signal(sig, lambda *_: stop.set())
+    with proxy:
+        print(f"fault proxy: {proxy.address[0]}:{proxy.address[1]} -> {a.robot[0]}:{a.robot[1]}", flush=True)
+        while not stop.is_set() and proxy.running:
+            stop.wait(0.1)
+    print(json.dumps({"stats": proxy.stats, "stop_reason": proxy.stop_reason or "signal",
+                      "error": None if proxy.error is None else repr(proxy.error)}, sort_keys=True), flush=True)
+    return 1 if proxy.error is not None else 0
+
+
+__all__ = ["LOOPBACK", "GARBAGE_KINDS", "FaultConfig", "FaultProxy", "main"]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

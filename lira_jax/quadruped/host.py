@@ -18,8 +18,10 @@ Per episode (Alg. 1, "Data collection"), at most ``episode_length`` = 600 contro
 5. the transition (o, a, d, o', r) is stored only if ``HostLink.transition_valid(o, o')`` (the next OBS
    really followed this CMD); r = (r1, r2, r3, r4) of app:quad from o';
 6. the episode ends at ``episode_length`` steps, when the clip of r1 or r2 activates (app:quad), when the
-   robot ends it (it fell: OBS terminated flag, ESTOP, BYE) or on the link's safe stop (no OBS within
-   ``obs_timeout_s``). The host then sends ESTOP(EPISODE_END): the robot stands while the host learns.
+   robot ends it (it fell: OBS terminated flag, ESTOP, BYE) or on the link's safe stops: no OBS within
+   ``obs_timeout_s`` (``"obs_timeout"``), or ``cmd_stall_steps`` OBS in a row that report no newer command
+   as applied (``"commands_ignored"``: ESTOP, and the next episode opens a new session). The host then sends
+   ESTOP(EPISODE_END): the robot stands while the host learns.
 
 Between episodes (Alg. 1, "Learning"), as in the worm loop: every stored transition is replayed once,
 uniformly shuffled without replacement, in minibatches of 32 (``QuadrupedLearner.replay_epoch``). After
@@ -51,16 +53,17 @@ import numpy as np
 from flax import serialization
 
 from lira_jax import buffer as buffer_lib
-from lira_jax import mpc
+from lira_jax import checks, mpc, runio
 from lira_jax.quadruped import (ACTION_DIM, CONTROL_PERIOD_S, DISTURBANCE_DIM, EPISODE_STEPS, MAX_FORCE_N,
                                 OBS_DIM)
 from lira_jax.quadruped import learner as learner_lib
 from lira_jax.quadruped import link as link_lib
 from lira_jax.quadruped import rewards as rewards_lib
+from lira_jax.runio import RunExistsError
 
-__all__ = ["CONDITIONS", "HostConfig", "StepRecord", "EpisodeResult", "Controller", "HostLoop", "RunExistsError",
-           "Interrupted", "observation_statistics", "load_obs_statistics", "save_snapshot", "load_snapshot",
-           "checkpoint_config", "checkpoint_record", "light_state"]
+__all__ = ["CONDITIONS", "HostConfig", "StepRecord", "EpisodeResult", "Controller", "Programs", "build_programs",
+           "HostLoop", "RunExistsError", "Interrupted", "observation_statistics", "load_obs_statistics",
+           "save_snapshot", "load_snapshot", "checkpoint_config", "checkpoint_record", "light_state"]
 
 #: Conditions the host runs: the paper's real-robot condition and the nominal baseline (adversary = prior).
 CONDITIONS = ("proposal_state", "nominal")
@@ -73,24 +76,12 @@ END_LENGTH, END_CLIP_R1, END_CLIP_R2, END_INTERRUPTED, END_RESET_TIMEOUT = (
     "length", "clip_r1", "clip_r2", "interrupted", "reset_timeout")
 
 
-class RunExistsError(RuntimeError):
-    """The output directory already holds a checkpoint and ``resume`` was not requested."""
-
-
 class Interrupted(Exception):
     """The run was stopped by Ctrl-C / SIGTERM / the ``stop`` event after its last checkpoint."""
 
     def __init__(self, episodes_done: int):
         super().__init__(f"interrupted; {episodes_done} complete episode(s) checkpointed (rerun with --resume)")
         self.episodes_done = episodes_done
-
-
-def _is_int(v, lo=None) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and (lo is None or v >= lo)
-
-
-def _is_num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass(frozen=True)
@@ -157,34 +148,32 @@ class HostConfig:
     max_failed_resets: int = 3
 
     def __post_init__(self):
-        def need(cond, field, allowed):
-            if not cond:
-                raise ValueError(f"HostConfig.{field}: got {getattr(self, field)!r}; allowed: {allowed}")
-
+        need = checks.fields(self)
         for f in ("episodes", "episode_length", "num_candidates", "horizon", "iterations", "buffer_capacity",
                   "batch_size", "replay_chunk", "max_failed_resets", "checkpoint_every"):
-            need(_is_int(getattr(self, f), 1), f, "an integer >= 1")
+            need(checks.is_int(getattr(self, f), 1), f, "an integer >= 1")
         for f in ("seed", "snapshot_every"):
-            need(_is_int(getattr(self, f), 0), f, "an integer >= 0")
-        need(_is_int(self.min_iterations, 0) and self.min_iterations <= self.iterations, "min_iterations",
+            need(checks.is_int(getattr(self, f), 0), f, "an integer >= 0")
+        need(checks.is_int(self.min_iterations, 0) and self.min_iterations <= self.iterations, "min_iterations",
              f"an integer in [0, iterations = {self.iterations}]")
         need(self.condition in CONDITIONS, "condition", CONDITIONS)
-        need(_is_num(self.rho) and self.rho > 0, "rho", "a finite number > 0")
+        need(checks.is_real(self.rho) and self.rho > 0, "rho", "a finite number > 0")
         need(self.planner_reset in PLANNER_RESETS, "planner_reset", PLANNER_RESETS)
         for f in ("lockstep", "explore", "learn", "terminate_on_clip"):
             need(isinstance(getattr(self, f), bool), f, "True or False")
-        need(_is_num(self.control_period_s) and self.control_period_s > 0, "control_period_s",
+        need(checks.is_real(self.control_period_s) and self.control_period_s > 0, "control_period_s",
              "a finite number > 0 (s)")
-        need(_is_num(self.send_margin_s) and 0 <= self.send_margin_s < self.control_period_s, "send_margin_s",
+        need(checks.is_real(self.send_margin_s) and 0 <= self.send_margin_s < self.control_period_s, "send_margin_s",
              f"a number in [0, control_period_s = {self.control_period_s}) (s)")
-        need(_is_num(self.reset_timeout_s) and self.reset_timeout_s > 0, "reset_timeout_s", "a finite number > 0")
+        need(checks.is_real(self.reset_timeout_s) and self.reset_timeout_s > 0, "reset_timeout_s",
+             "a finite number > 0 (s)")
         need(self.episode_length <= self.buffer_capacity, "episode_length",
              f"<= buffer_capacity = {self.buffer_capacity}")
         kept = self.num_candidates * 0.25
         need(kept == int(kept), "num_candidates", "a multiple of 4 (1/4 of the candidates are kept, app:mpc)")
         for f in ("obs_shift", "obs_scale"):
             v = getattr(self, f)
-            need(isinstance(v, tuple) and len(v) in (0, OBS_DIM) and all(_is_num(x) for x in v), f,
+            need(isinstance(v, tuple) and len(v) in (0, OBS_DIM) and all(checks.is_real(x) for x in v), f,
                  f"an empty tuple or a tuple of {OBS_DIM} finite numbers")
         need(all(x > 0 for x in self.obs_scale), "obs_scale", "positive numbers")
         need(not self.obs_shift or self.obs_scale, "obs_shift", "empty unless obs_scale is given")
@@ -284,7 +273,7 @@ class Controller:
 
     ``act(state, planner_state, obs, key, deadline, explore, rng) -> (StepRecord, planner_state)``;
     ``deadline`` is a ``time.perf_counter()`` value (``math.inf``: all K iterations). Also used directly
-    (without a link) to evaluate a model on the simulator (scripts/quadruped_demo.py).
+    (without a link) to evaluate a model on the simulator.
     """
 
     def __init__(self, learner: learner_lib.QuadrupedLearner, mpc_config: mpc.AccelMPPIConfig,
@@ -395,35 +384,56 @@ def _counter_delta(before: dict, after: dict) -> dict:
     return {k: after[k] - before.get(k, 0) for k in after if after[k] - before.get(k, 0)}
 
 
+class Programs(NamedTuple):
+    """The compiled parts of a :class:`HostLoop`, which every loop of the same learner and planner may share."""
+
+    learner: learner_lib.QuadrupedLearner
+    controller: Controller
+    built_for: tuple  # (learner config, planner config, min_iterations): what a loop sharing them must have
+
+
+def _programs_key(config: HostConfig) -> tuple:
+    return config.learner_config(), config.mpc_config(), config.min_iterations
+
+
+def build_programs(config: HostConfig) -> Programs:
+    """The learner and the controller of ``config`` (compiled on first use)."""
+    learner = learner_lib.make(config.learner_config())
+    return Programs(learner, Controller(learner, config.mpc_config(), config.min_iterations), _programs_key(config))
+
+
 class HostLoop:
     """The host loop of one configuration: the learner, the controller and the compiled programs.
 
     Build it once and call :meth:`run` (a whole run with checkpoints) or :meth:`episode` (one episode on an
-    open link); several runs of one ``HostLoop`` share its compiled programs.
+    open link); several runs of one ``HostLoop`` share its compiled programs. ``programs`` (from
+    :func:`build_programs` or another loop's ``programs``) reuses compiled parts; they must be built for the
+    same learner and planner configuration.
     """
 
-    def __init__(self, config: HostConfig = HostConfig(), log: Optional[Callable[[str], None]] = print):
+    def __init__(self, config: HostConfig = HostConfig(), log: Optional[Callable[[str], None]] = print, *,
+                 programs: Optional[Programs] = None):
         if not isinstance(config, HostConfig):
             raise TypeError(f"HostLoop: expected a HostConfig, got {type(config).__name__}")
+        if programs is None:
+            programs = build_programs(config)
+        elif programs.built_for != _programs_key(config):
+            raise ValueError("HostLoop: the programs were built for another learner or planner configuration; "
+                             "pass build_programs(config)")
         self.config = config
         self.log = log if log is not None else (lambda line: None)
-        self.learner = learner_lib.make(config.learner_config())
-        self.controller = Controller(self.learner, config.mpc_config(), config.min_iterations)
-        self._store = None
+        self.programs = programs
+        self.learner, self.controller = programs.learner, programs.controller
 
     def replace(self, **changes) -> "HostLoop":
         """A HostLoop with other run settings (episodes, checkpoint_every, lockstep, explore, ...) that shares
         this one's learner, controller and compiled programs. Fields that change the learner or the planner
         (condition, sizes, observation statistics) need a new HostLoop."""
         new = dataclasses.replace(self.config, **changes)
-        if new.learner_config() != self.config.learner_config() or new.mpc_config() != self.config.mpc_config() \
-                or new.min_iterations != self.config.min_iterations:
+        if _programs_key(new) != self.programs.built_for:
             raise ValueError(f"HostLoop.replace: {sorted(changes)} change the learner or the planner; build a new "
                              "HostLoop for them")
-        other = object.__new__(HostLoop)
-        other.__dict__.update(self.__dict__)
-        other.config = new
-        return other
+        return HostLoop(new, log=self.log, programs=self.programs)
 
     # ---- state ------------------------------------------------------------------------------------
     def init(self):
@@ -575,15 +585,16 @@ class HostLoop:
 
         resume: continue from the latest checkpoint (ConfigMismatchError for another configuration);
         without it an existing checkpoint raises :class:`RunExistsError`. link_config: ``HostLinkConfig``
-        overrides (e.g. ``obs_timeout_s``). stop: an event that acts like Ctrl-C. handle_signals: install the
-        SIGINT/SIGTERM handlers (main thread only). on_episode(episode, state, row): after each checkpoint.
+        overrides (e.g. ``obs_timeout_s``, ``cmd_resend_s``), checked before anything is compiled or sent.
+        stop: an event that acts like Ctrl-C. handle_signals: install the SIGINT/SIGTERM handlers (main
+        thread only). on_episode(episode, state, row): after each checkpoint.
         on_step(episode, t): before every control step.
         Returns the summary; raises :class:`Interrupted` after a clean stop.
         """
         from lira_jax.checkpoint import RunCheckpointer
-        from lira_jax.train import append_jsonl, write_json_atomic
 
         cfg = self.config
+        link_cfg = link_lib.HostLinkConfig(**(link_config or {}))  # a bad link setting fails before any compile
         os.makedirs(out_dir, exist_ok=True)
         metrics_path = os.path.join(out_dir, "metrics.jsonl")
         ckpt_config, ckpt_defaults = checkpoint_record(cfg)
@@ -616,18 +627,18 @@ class HostLoop:
                 tmp = metrics_path + ".resume"
                 if os.path.exists(tmp):
                     os.remove(tmp)
-                append_jsonl(tmp, history)
+                runio.append_jsonl(tmp, history)
                 os.replace(tmp, metrics_path)
                 self.log(f"resuming after episode {latest} ({int(buf.size)} transitions stored)")
             elif os.path.exists(metrics_path):
                 os.remove(metrics_path)
-            write_json_atomic(os.path.join(out_dir, "config.json"),
+            runio.write_json_atomic(os.path.join(out_dir, "config.json"),
                               {**ckpt_config, "episodes": cfg.episodes, "robot": list(robot_addr)})
             warm = self.warmup(state)
             self.log(f"control path compiled in {warm:.1f} s ({jax.devices()[0].platform})")
             if cfg.snapshot_every and start == 0:
                 self._snapshot(out_dir, 0, state)
-            link = link_lib.HostLink(tuple(robot_addr), bind=bind, **(link_config or {}))
+            link = link_lib.HostLink(tuple(robot_addr), bind=bind, config=link_cfg)
             link.connect()
             self.log(f"connected to {robot_addr[0]}:{robot_addr[1]} (control period "
                      f"{link.control_period_s:.3f} s, force limit {link.robot_max_force_N:.0f} N)")
@@ -684,7 +695,7 @@ class HostLoop:
                     save(ep + 1)
                     saved_ep = ep + 1
                 row["checkpoint_s"] = time.perf_counter() - t2
-                append_jsonl(metrics_path, [row])
+                runio.append_jsonl(metrics_path, [row])
                 if cfg.snapshot_every and (ep + 1) % cfg.snapshot_every == 0:
                     self._snapshot(out_dir, ep + 1, state)
                 self.log(self._line(row))
@@ -692,7 +703,7 @@ class HostLoop:
                     on_episode(ep + 1, state, row)
                 ep += 1
             summary = self._summary(history, link)
-            write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
+            runio.write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
             return summary
         finally:
             if link is not None:

@@ -27,8 +27,6 @@ gradient of L_qVAE (L_LiRA) alone, so updating the q-VAE with its own AdaTerm an
 """
 from __future__ import annotations
 
-import functools
-import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple, Optional
 
@@ -38,6 +36,8 @@ import jax.numpy as jnp
 import optax
 
 from lira_jax import buffer as buffer_lib
+from lira_jax import checks
+from lira_jax import replay as replay_lib
 from lira_jax import lira, mpc
 from lira_jax import qvae as qvae_lib
 from lira_jax.model import mean_rollout_return
@@ -84,22 +84,16 @@ class QuadrupedConfig:
     replay_chunk: int = 32
 
     def __post_init__(self):
-        if not isinstance(self.qvae, qvae_lib.QVAEConfig):
-            raise ValueError(f"QuadrupedConfig.qvae: got {type(self.qvae).__name__}; allowed: a QVAEConfig")
-        if not isinstance(self.lira, lira.LiRAConfig):
-            raise ValueError(f"QuadrupedConfig.lira: got {type(self.lira).__name__}; allowed: a LiRAConfig")
-        if self.lira.obs_dim != self.qvae.latent_dim:
-            raise ValueError(f"QuadrupedConfig.lira.obs_dim: got {self.lira.obs_dim}; allowed: "
-                             f"qvae.latent_dim = {self.qvae.latent_dim} (LiRA works on the latent state)")
-        v = self.qvae_learning_rate
-        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
-            raise ValueError(f"QuadrupedConfig.qvae_learning_rate: got {v!r}; allowed: a finite number > 0")
-        if not isinstance(self.qvae_on_next, bool):
-            raise ValueError(f"QuadrupedConfig.qvae_on_next: got {self.qvae_on_next!r}; allowed: True or False")
+        need = checks.fields(self)
+        need(isinstance(self.qvae, qvae_lib.QVAEConfig), "qvae", "a QVAEConfig")
+        need(isinstance(self.lira, lira.LiRAConfig), "lira", "a LiRAConfig")
+        checks.require(self.lira.obs_dim == self.qvae.latent_dim, "QuadrupedConfig", "lira.obs_dim",
+                       self.lira.obs_dim, f"qvae.latent_dim = {self.qvae.latent_dim} (LiRA works on the latent state)")
+        need(checks.is_real(self.qvae_learning_rate) and self.qvae_learning_rate > 0, "qvae_learning_rate",
+             "a finite number > 0")
+        need(isinstance(self.qvae_on_next, bool), "qvae_on_next", "True or False")
         for f in ("batch_size", "replay_chunk"):
-            v = getattr(self, f)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
-                raise ValueError(f"QuadrupedConfig.{f}: got {v!r}; allowed: an integer >= 1")
+            need(checks.is_int(getattr(self, f), 1), f, "an integer >= 1")
 
 
 def make_config(condition: str = "proposal_state", *, lira_overrides: Optional[dict] = None,
@@ -221,6 +215,7 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
 
     def loss(state: QuadrupedState, batch: ObsBatch):
         """L_qVAE + L_LiRA (coefficients 1) and all metrics, without updating anything."""
+        batch = lira.valid_rows(batch)
         obs, mask = _qvae_inputs(batch)
         l_q, m_q = qv.loss(state.qvae, obs, _noise_key(state), mask)
         l_l, m_l = ll.loss(state.lira.params, state.lira.hyper, _latent_batch(state.qvae, batch))
@@ -229,8 +224,10 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
     def train_step(state: QuadrupedState, batch: ObsBatch):
         """One minibatch: AdaTerm on the q-VAE's −q-ELBO and ``lira.train_step`` on (sg z, a, sg z', r, d).
 
-        A minibatch without a valid row changes nothing (padding at the end of an epoch).
+        A minibatch without a valid row changes nothing (padding at the end of an epoch); masked rows are zeroed
+        before anything uses them (``lira.valid_rows``).
         """
+        batch = lira.valid_rows(batch)
         obs, mask = _qvae_inputs(batch)
         (l_q, m_q), g = jax.value_and_grad(qv.loss, has_aux=True)(state.qvae, obs, _noise_key(state), mask)
         updates, q_opt_state = q_opt.update(g, state.qvae_opt, state.qvae)
@@ -292,49 +289,11 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
         rows = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), rows)
         return buffer_lib.add(buf, rows)
 
-    def _replay(state, buf, perm, start, num_batches):
-        def step(carry, rows, mask):
-            st, sums, count = carry
-            st, m = train_step(st, ObsBatch(rows.s, rows.a, rows.s_next, rows.r, rows.d, mask))
-            used = jnp.any(mask) & (m["skipped"] == 0)  # a skipped (non-finite) step is only counted
-            sums = {k: sums[k] + (m[k] if k in lira.COUNTED_METRICS else jnp.where(used, m[k], 0.0))
-                    for k in sums}
-            return (st, sums, count + used.astype(jnp.float32)), None
-
-        zeros = {k: jnp.zeros(()) for k in METRIC_KEYS + lira.COUNTED_METRICS}
-        (st, sums, count), _ = buffer_lib.replay(step, (state, zeros, jnp.zeros(())), buf, perm, start,
-                                                 num_batches, cfg.batch_size)
-        return st, sums, count
-
-    small = min(8, cfg.replay_chunk)
-    replay_fns = {n: jax.jit(functools.partial(_replay, num_batches=n), donate_argnums=(0,))
-                  for n in sorted({cfg.replay_chunk, small})}
-    permute = jax.jit(buffer_lib.epoch_permutation)
-
-    def replay_epoch(state: QuadrupedState, buf: buffer_lib.Buffer, key):
-        """Every stored transition once, uniformly shuffled without replacement, minibatches of
-        ``batch_size``; returns the new state and the epoch means of the metrics (+ ``train_steps``, and the counts
-        ``nonfinite_steps`` and ``skipped_steps`` of the non-finite steps, LiRAConfig.skip_nonfinite).
-
-        ``state`` is donated (do not reuse the argument)."""
-        size = int(jax.device_get(buf.size))
-        perm = permute(key, buf)
-        nb = buffer_lib.num_minibatches(size, cfg.batch_size)
-        total = {k: 0.0 for k in METRIC_KEYS + lira.COUNTED_METRICS}
-        count = 0.0
-        start = 0
-        while start < nb:
-            n = cfg.replay_chunk if nb - start >= cfg.replay_chunk else small
-            state, sums, c = replay_fns[n](state, buf, perm, jnp.int32(start))
-            sums, c = jax.device_get((sums, c))
-            for k in total:
-                total[k] += float(sums[k])
-            count += float(c)
-            start += n
-        metrics = {k: v / max(count, 1.0) for k, v in total.items() if k not in lira.COUNTED_METRICS}
-        metrics["train_steps"] = count
-        metrics["nonfinite_steps"], metrics["skipped_steps"] = total["nonfinite"], total["skipped"]
-        return state, metrics
+    replay_epoch = replay_lib.make_epoch(
+        train_step, lambda rows, mask: ObsBatch(rows.s, rows.a, rows.s_next, rows.r, rows.d, mask), METRIC_KEYS,
+        batch_size=cfg.batch_size, chunk=cfg.replay_chunk, agents_axis=False)
+    # replay_epoch(state, buf, key) -> (state, epoch means of the metrics + train_steps, nonfinite_steps,
+    # skipped_steps); every stored transition once, shuffled without replacement; ``state`` is donated
 
     return QuadrupedLearner(config=cfg, qvae=qv, lira=ll, init=jax.jit(init), train_step=train_step, loss=loss,
                             replay_epoch=replay_epoch, encode=encode, disturb=disturb,
