@@ -21,7 +21,8 @@ Two backends share one ``mujoco.MjModel`` (same options, so they agree):
 Actions and disturbances are in normalized units: they are clipped to [-1, 1] and multiplied by the
 head / tail maximum torque (the actuator gear). The observation (size ``3 n_joints + 5``) is
 ``[joint angles (n), joint velocities (n), previous normalized torques (n): head = previous action,
-tail = previous disturbance, root height, root pitch, root forward velocity, root vertical velocity,
+tail = previous disturbance (``prev_disturbance="command"``: the applied command; ``"estimate"``: the tail torques
+estimated by inverse dynamics from the joints' motion, as a robot would), root height, root pitch, root forward velocity, root vertical velocity,
 root pitch velocity]``; see :func:`observation_layout`. The root body is the middle segment.
 """
 
@@ -30,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, NamedTuple
 
@@ -43,6 +45,7 @@ N_ROOT_OBS = 5
 SOLVERS = ("newton", "cg")
 CONES = ("pyramidal", "elliptic")
 BACKENDS = ("mjx", "mujoco")
+PREV_DISTURBANCES = ("command", "estimate")
 
 
 def _check(cond: bool, field: str, given: Any, allowed: str) -> None:
@@ -89,6 +92,10 @@ class WormConfig:
     ls_iterations: int = 4
     tolerance: float = 1e-6
     cone: str = "pyramidal"
+    # -- the previous disturbance in the observation (app:worm: "estimated based on the dynamics") --
+    # "command": the tail torques applied; "estimate": inverse dynamics over the control step's last physics
+    # step (finite-difference accelerations of the measured joint velocities, MuJoCo's mj_inverse)
+    prev_disturbance: str = "command"
 
     def __post_init__(self):
         _check(self.task in TASK_JOINTS, "task", self.task, f"one of {sorted(TASK_JOINTS)}")
@@ -108,6 +115,8 @@ class WormConfig:
         _check(self.tolerance >= 0, "tolerance", self.tolerance, "a number >= 0")
         _check(self.solver in SOLVERS, "solver", self.solver, f"one of {SOLVERS}")
         _check(self.cone in CONES, "cone", self.cone, f"one of {CONES}")
+        _check(self.prev_disturbance in PREV_DISTURBANCES, "prev_disturbance", self.prev_disturbance,
+               f"one of {PREV_DISTURBANCES}")
         if self.root_segment is not None:
             _check(isinstance(self.root_segment, int) and 0 <= self.root_segment <= self.n_joints,
                    "root_segment", self.root_segment, f"None or an int in [0, {self.n_joints}]")
@@ -443,15 +452,24 @@ def _make_mjx(config: WormConfig) -> Env:
             info={"t": jnp.zeros((), jnp.int32)},
         )
 
+    tail_dofs = jnp.asarray(idx.joint_qvel[N_HEAD_JOINTS:])
+
     def step(state, action, disturbance):
         ctrl = jnp.concatenate([jnp.clip(action, -1.0, 1.0), jnp.clip(disturbance, -1.0, 1.0)]).astype(dtype)
         data = state.data.replace(ctrl=ctrl)
-        data = jax.lax.fori_loop(0, config.frame_skip, lambda _, d: mjx.step(m, d), data)
+        if config.prev_disturbance == "command":
+            data = jax.lax.fori_loop(0, config.frame_skip, lambda _, d: mjx.step(m, d), data)
+            prev = ctrl
+        else:  # the last physics step's acceleration from the velocities, through inverse dynamics
+            before = jax.lax.fori_loop(0, config.frame_skip - 1, lambda _, d: mjx.step(m, d), data)
+            data = mjx.step(m, before)
+            inv = mjx.inverse(m, before.replace(qacc=(data.qvel - before.qvel) / config.timestep))
+            prev = ctrl.at[N_HEAD_JOINTS:].set(inv.qfrc_inverse[tail_dofs] / config.tail_max_torque)
         tip = head_tip_x(jnp, config, data.qpos, idx)
         t = state.info["t"] + 1
         return state.replace(
             data=data,
-            obs=observe(jnp, config, data.qpos, data.qvel, ctrl, idx),
+            obs=observe(jnp, config, data.qpos, data.qvel, prev, idx),
             reward=(config.reward_scale * (tip - state.metrics["tip_x"])).astype(dtype),
             done=(t >= config.episode_length).astype(dtype),
             metrics={**state.metrics, "tip_x": tip},
@@ -531,11 +549,31 @@ def _make_native(config: WormConfig, nthread: int | None) -> Env:
             reward=np.zeros(n), done=np.zeros(n),
             metrics={"tip_x": tip, "tip_x0": tip.copy()}, info={"t": np.zeros(n, np.int32)})
 
-    def _advance(datas, ctrl, qpos, qvel, lo, hi):
+    tail_dofs = idx.joint_qvel[N_HEAD_JOINTS:]
+    scratch = threading.local()  # one MjData per thread for the inverse dynamics
+
+    def _estimate(d, v_before, q_before) -> np.ndarray:
+        """The tail torques (normalized) that explain the last physics step's motion: mj_inverse at the state
+        before it with the finite-difference acceleration."""
+        s = getattr(scratch, "data", None)
+        if s is None:
+            s = scratch.data = mujoco.MjData(mj_model)
+        s.qpos[:], s.qvel[:] = q_before, v_before
+        s.qacc[:] = (d.qvel - v_before) / config.timestep
+        mujoco.mj_inverse(mj_model, s)
+        return s.qfrc_inverse[tail_dofs] / config.tail_max_torque
+
+    def _advance(datas, ctrl, qpos, qvel, prev, lo, hi):
         for i in range(lo, hi):
             d = datas[i]
             d.ctrl[:] = ctrl[i]
-            mujoco.mj_step(mj_model, d, config.frame_skip)
+            if config.prev_disturbance == "command":
+                mujoco.mj_step(mj_model, d, config.frame_skip)
+            else:
+                mujoco.mj_step(mj_model, d, config.frame_skip - 1)
+                q_before, v_before = d.qpos.copy(), d.qvel.copy()
+                mujoco.mj_step(mj_model, d)
+                prev[i, N_HEAD_JOINTS:] = _estimate(d, v_before, q_before)
             qpos[i] = d.qpos
             qvel[i] = d.qvel
 
@@ -547,25 +585,26 @@ def _make_native(config: WormConfig, nthread: int | None) -> Env:
                               axis=1)
         qpos = np.empty((n, nq))
         qvel = np.empty((n, nv))
+        prev = ctrl.copy()  # the observed previous torques (the tail's replaced by estimates if asked)
         # mj_step releases the GIL; at least 4 worms per task, or the handoff costs more than it saves
         workers = min(nthread, n // 4)
         if workers <= 1:
-            _advance(datas, ctrl, qpos, qvel, 0, n)
+            _advance(datas, ctrl, qpos, qvel, prev, 0, n)
         else:
             if not pool:
                 pool.append(ThreadPoolExecutor(max_workers=nthread - 1, thread_name_prefix="worm"))
             bounds = np.linspace(0, n, workers + 1).astype(int)
-            futures = [pool[0].submit(_advance, datas, ctrl, qpos, qvel, bounds[j], bounds[j + 1])
+            futures = [pool[0].submit(_advance, datas, ctrl, qpos, qvel, prev, bounds[j], bounds[j + 1])
                        for j in range(1, workers)]
             # the calling thread takes the first share: its work hides the workers' wake-up
-            _advance(datas, ctrl, qpos, qvel, bounds[0], bounds[1])
+            _advance(datas, ctrl, qpos, qvel, prev, bounds[0], bounds[1])
             for f in futures:
                 f.result()
         tip = head_tip_x(np, config, qpos, idx)
         t = state.info["t"] + 1
         return NativeWormState(
             datas=datas,
-            obs=observe(np, config, qpos, qvel, ctrl, idx),
+            obs=observe(np, config, qpos, qvel, prev, idx),
             reward=config.reward_scale * (tip - state.metrics["tip_x"]),
             done=(t >= config.episode_length).astype(np.float64),
             metrics={**state.metrics, "tip_x": tip}, info={**state.info, "t": t})

@@ -137,6 +137,15 @@ def _merge(like: dict, saved: dict) -> dict:
     return {k: (_merge(v, saved[k]) if k in saved else v) for k, v in like.items()}
 
 
+def _with_new_hypers(like: dict, saved: dict) -> dict:
+    """``saved`` with the hyperparameter leaves it lacks (added to ``LiRAHyper`` after it was written) taken from
+    ``like``, i.e. from the run's config, which the fingerprint has already matched at their defaults."""
+    if not (isinstance(like, dict) and isinstance(saved, dict)):
+        return saved
+    return {k: ({**like[k], **v} if k == "hyper" and isinstance(like.get(k), dict) and isinstance(v, dict)
+                else _with_new_hypers(like.get(k), v)) for k, v in saved.items()}
+
+
 def fingerprint(config: dict) -> str:
     """A stable hash of a JSON-able configuration dict."""
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -426,7 +435,7 @@ class RunCheckpointer:
             raise CheckpointError(f"its arrays cannot be read ({_summary(e)})") from None
         try:
             like = serialization.to_state_dict(jax.device_get(state_like))
-            saved = _merge(like, restored["state"]) if eval_only else restored["state"]
+            saved = _merge(like, restored["state"]) if eval_only else _with_new_hypers(like, restored["state"])
             state = serialization.from_state_dict(jax.device_get(state_like), saved)
             state = jax.tree.map(lambda like, x: jnp.asarray(x, like.dtype), state_like, state)
             buffers = buffers_like if eval_only else _untrim_buffers(restored["buffers"], buffers_like)

@@ -50,6 +50,8 @@ sg = jax.lax.stop_gradient
 
 FLOWS = ("odd", "transformable")
 ADVERSARY_GRADIENTS = ("hrg", "score")
+BOUNDED_REPRS = ("squmoid", "clip")
+GAP_REDUCTIONS = ("sum", "mean")
 KL_SAMPLES = ("buffer", "fresh")
 CONDITIONS = ("nominal", "full", "proposal", "proposal_state", "no_lira", "no_rnf", "no_hrg", "no_mmb")
 
@@ -73,6 +75,14 @@ class LiRAConfig:
         stored disturbances through HRG) or "fresh" (an experiment, not the paper: at base points of the
         current adversary, reparameterized, one per minibatch row; needs adversary_gradient="hrg";
         docs/deviations.md). The adversarial term ℓ^a always uses the stored d.
+      bounded_repr: how λ, γ and λ(s) are kept in [0, 1] — "squmoid" (λ = Squmoid(u) of a free u, as the slack;
+        1 is never reached) or "clip" (a reading of the paper's "restricted within [0, 1]": the value itself,
+        projected onto [0, 1] after every update, so 0 and 1 are reachable; λ(s) = clip(network output), the
+        gradient passing where inside). A number per agent: both readings vmap in one program.
+      gap_reduction: the light-robust gap as the sum of the per-dimension log-likelihood differences over the
+        dimensions of y ("sum", eq:light_robust as written) or their mean ("mean": ρ and ε per dimension). It
+        changes only the gap that the constraint sees — λ's residual δ, the slack's loss and its ε band — never the
+        models' likelihoods ℓ^m, ℓ^a. A number per agent.
       gap_exclude: indices into y = [s', r] left out of the light-robust gap of eq:light_robust (the gap
         that λ, the slack Δ and the logged ``gap`` see); ``()`` = every dimension (the paper). An experiment,
         not the paper (docs/deviations.md): e.g. the worm's observation dimensions that copy the previous
@@ -110,6 +120,8 @@ class LiRAConfig:
     input_scale: tuple = ()
     output_scale: tuple = ()
     gap_exclude: tuple = ()
+    bounded_repr: str = "squmoid"
+    gap_reduction: str = "sum"
     # numbers
     rho: float = 1.5
     beta: float = 1e-3
@@ -132,6 +144,8 @@ class LiRAConfig:
         need(self.flow in FLOWS, "flow", FLOWS)
         need(self.adversary_gradient in ADVERSARY_GRADIENTS, "adversary_gradient", ADVERSARY_GRADIENTS)
         need(self.kl_samples in KL_SAMPLES, "kl_samples", KL_SAMPLES)
+        need(self.bounded_repr in BOUNDED_REPRS, "bounded_repr", BOUNDED_REPRS)
+        need(self.gap_reduction in GAP_REDUCTIONS, "gap_reduction", GAP_REDUCTIONS)
         need(isinstance(self.skip_nonfinite, bool), "skip_nonfinite", "True or False")
         if self.kl_samples == "fresh" and self.adversary_gradient != "hrg":
             raise ValueError("LiRAConfig.kl_samples='fresh' reparameterizes samples of the adversary and needs "
@@ -204,6 +218,9 @@ class LiRAConfig:
             learn_gamma=f(1.0 if self.gamma is None else 0.0),
             gamma_fixed=f(self.gamma_init if self.gamma is None else self.gamma),
             gamma_init=f(self.gamma_init),
+            clip_bounded=f(1.0 if self.bounded_repr == "clip" else 0.0),
+            gap_scale=f(1.0 if self.gap_reduction == "sum"
+                        else 1.0 / (self.obs_dim + self.reward_dim - len(self.gap_exclude))),
         )
 
 
@@ -232,6 +249,8 @@ class LiRAHyper:
     learn_gamma: jax.Array
     gamma_fixed: jax.Array
     gamma_init: jax.Array
+    clip_bounded: jax.Array  # 1: λ, γ, λ(s) clipped onto [0, 1] (bounded_repr="clip"); 0: Squmoid
+    gap_scale: jax.Array  # 1 (gap_reduction="sum") or 1 / the gap's dimensions ("mean")
 
 
 def preset(condition: str, obs_dim: int, action_dim: int, disturbance_dim: int, reward_dim: int = 1,
@@ -240,8 +259,10 @@ def preset(condition: str, obs_dim: int, action_dim: int, disturbance_dim: int, 
 
     ``overrides`` replace any field (e.g. ``rho=1.0``), validated like the config itself.
     """
+    condition, readings = parse_condition(condition) if "@" in condition else (condition, {})
     if condition not in CONDITIONS:
         raise ValueError(f"condition: got {condition!r}; allowed: {CONDITIONS}")
+    overrides = {**readings, **overrides}
     sigma0 = overrides.get("sigma0", 0.2 / 3)
     base = dict(obs_dim=obs_dim, action_dim=action_dim, disturbance_dim=disturbance_dim,
                 reward_dim=reward_dim, sigma0=sigma0, d_max=15.0 * sigma0)
@@ -261,6 +282,27 @@ def preset(condition: str, obs_dim: int, action_dim: int, disturbance_dim: int, 
     if unknown:
         raise ValueError(f"preset overrides: unknown fields {unknown}; allowed: {sorted(fields)}")
     return LiRAConfig(**kwargs)
+
+
+#: readings of the paper where it leaves a choice open (docs/deviations.md): LiRAConfig fields per name; a condition
+#: written ``base@r1+r2`` is ``base`` with those readings (``parse_condition``); all are numbers, so they share a program
+READINGS = {"clip": dict(bounded_repr="clip"), "mean": dict(gap_reduction="mean")}
+
+
+def parse_condition(spec: str) -> tuple[str, dict]:
+    """``"proposal@clip+mean"`` → ``("proposal", {fields of the readings})``; a bare condition has none."""
+    base, sep, rest = spec.partition("@")
+    names = [n for n in rest.split("+")] if sep else []
+    if base not in CONDITIONS:
+        raise ValueError(f"condition {spec!r}: unknown {base!r}; allowed: {', '.join(CONDITIONS)}")
+    bad = [n for n in names if n not in READINGS]
+    if (sep and not names) or bad or len(set(names)) != len(names):
+        raise ValueError(f"condition {spec!r}: readings after '@' are distinct names from {', '.join(READINGS)}, "
+                         "joined by '+'")
+    out: dict = {}
+    for n in names:
+        out.update(READINGS[n])
+    return base, out
 
 
 def stack_hypers(hypers):
@@ -332,7 +374,7 @@ def learner(config: LiRAConfig) -> Learner:
             "adversary": adversary.init(k_adv, s),
             "slack": slack_net.init(k_slack, s),
         }
-        lam_raw = constraints.bounded_inverse(hyper.lambda_init)
+        lam_raw = _raw_of(hyper.lambda_init, hyper)
         if lambda_net is None:
             params["lambda"] = lam_raw
         else:
@@ -341,19 +383,19 @@ def learner(config: LiRAConfig) -> Learner:
             p = jax.tree_util.tree_map_with_path(
                 lambda path, x: x + lam_raw if _is_output_bias(path) else x, p)
             params["lambda"] = p
-        params["gamma"] = constraints.bounded_inverse(hyper.gamma_init)
+        params["gamma"] = _raw_of(hyper.gamma_init, hyper)
         return LiRAState(params=params, opt_state=optimizer.init(params), hyper=hyper,
                          step=jnp.zeros((), jnp.int32))
 
     def lambda_value(params, hyper, s):
         if lambda_net is None:
-            learned = constraints.bounded(params["lambda"])
+            learned = _value_of(params["lambda"], hyper)
         else:
-            learned = constraints.bounded(lambda_net.apply(params["lambda"], norm(s))[..., 0])
+            learned = _value_of(lambda_net.apply(params["lambda"], norm(s))[..., 0], hyper)
         return jnp.where(hyper.learn_lambda > 0, learned, hyper.lambda_fixed)
 
     def gamma_value(params, hyper):
-        return jnp.where(hyper.learn_gamma > 0, constraints.bounded(params["gamma"]), hyper.gamma_fixed)
+        return jnp.where(hyper.learn_gamma > 0, _value_of(params["gamma"], hyper), hyper.gamma_fixed)
 
     def disturb(params, hyper, s, key):
         """d ~ ϖ(d | s; φ) for data collection (the prior N(0, σ0) clipped to d_max when β = ∞)."""
@@ -370,7 +412,7 @@ def learner(config: LiRAConfig) -> Learner:
             ex = np.asarray(config.gap_exclude)
             gap = gap - jnp.sum(gap_per_dim(model, y[..., ex], loc[..., ex], scale[..., ex], raw_rnf[..., ex, :]),
                                 axis=-1)
-        gap = sg(gap)
+        gap = sg(gap) * hyper.gap_scale
         delta = constraints.slack(slack_net.apply(params["slack"], norm(s))[..., 0], hyper.slack_max)
         return gap, delta, constraints.light_robust_residual(gap, hyper.rho, delta)
 
@@ -470,16 +512,48 @@ def learner(config: LiRAConfig) -> Learner:
         any_valid = jnp.any(batch.mask)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
+        params = _project(params, state.hyper, scalar_lambda=lambda_net is None)
         (params, opt_state), finite, apply = guarded_update(any_valid, config.skip_nonfinite, grads,
                                                             (params, opt_state), (state.params, state.opt_state))
         new_state = state.replace(params=params, opt_state=opt_state,
                                   step=state.step + apply.astype(jnp.int32))
-        return new_state, {**metrics, "nonfinite": (any_valid & ~finite).astype(jnp.float32),
+        return new_state, {**metrics, **update_norms(state.params, params),
+                           "nonfinite": (any_valid & ~finite).astype(jnp.float32),
                            "skipped": (any_valid & ~apply).astype(jnp.float32)}
 
     return Learner(config=config, model=model, adversary=adversary, init=init, train_step=train_step,
                    loss=loss, disturb=disturb, lambda_value=lambda_value, gamma_value=gamma_value,
                    constraint_terms=constraint_terms)
+
+
+def _raw_of(value, hyper):
+    """The free parameter whose bounded value is ``value``: itself when clipped, Squmoid's inverse otherwise."""
+    return jnp.where(hyper.clip_bounded > 0, value, constraints.bounded_inverse(value))
+
+
+def _value_of(raw, hyper):
+    """λ or γ in [0, 1] from its free parameter (``LiRAConfig.bounded_repr``)."""
+    return jnp.where(hyper.clip_bounded > 0, jnp.clip(raw, 0.0, 1.0), constraints.bounded(raw))
+
+
+def _project(params, hyper, scalar_lambda: bool):
+    """bounded_repr="clip": λ and γ projected back onto [0, 1] after the update (λ(s)'s output is clipped instead)."""
+    clip = hyper.clip_bounded > 0
+    out = dict(params)
+    names = ("lambda", "gamma") if scalar_lambda else ("gamma",)
+    for name in names:
+        out[name] = jnp.where(clip, jnp.clip(params[name], 0.0, 1.0), params[name])
+    return out
+
+
+def update_norms(old, new) -> dict:
+    """The applied update's size of the RNF (the world model's disturbance conditioner) and of the adversary:
+    ``upd_rnf``, ``upd_adv`` (L2 norms over their parameters); shows whether (1 − λ) still moves them."""
+    def norm(a, b):
+        return optax.tree.norm(jax.tree.map(lambda x, y: x - y, b, a))
+
+    return {"upd_rnf": norm(old["model"]["params"]["conditioner"], new["model"]["params"]["conditioner"]),
+            "upd_adv": norm(old["adversary"], new["adversary"])}
 
 
 def valid_rows(batch):

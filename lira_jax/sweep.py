@@ -75,6 +75,16 @@ class DeviceError(ValueError):
     """More devices requested than visible."""
 
 
+def _valid_condition(spec: str) -> bool:
+    from lira_jax.lira import parse_condition
+
+    try:
+        parse_condition(spec)
+        return True
+    except ValueError:
+        return False
+
+
 # --------------------------------------------------------------------------------------------------
 # The settings of a sweep, built once from the arguments
 # --------------------------------------------------------------------------------------------------
@@ -102,17 +112,18 @@ class SweepConfig:
     tensorboard: bool = False
     eval_reserve: float = 0.0
     lira_overrides: dict = field(default_factory=dict)  # --set, checked against LiRAConfig
+    env_overrides: dict = field(default_factory=dict)  # --env, checked against envs.worm.WormConfig
     eval_planner: dict = field(default_factory=dict)  # --eval-planner: a test variant, not part of the run
 
     def __post_init__(self):
-        from lira_jax.lira import CONDITIONS
+        from lira_jax.lira import CONDITIONS, READINGS
 
         need = checks.fields(self)
         need(self.preset in PRESETS, "preset", ", ".join(PRESETS))
         need(isinstance(self.settings, Preset), "settings", "a Preset")
         need(bool(self.tasks) and all(t in TASKS for t in self.tasks), "tasks", f"some of {', '.join(TASKS)}")
-        need(bool(self.conditions) and all(c in CONDITIONS for c in self.conditions), "conditions",
-             f"some of {', '.join(CONDITIONS)}")
+        need(bool(self.conditions) and all(_valid_condition(c) for c in self.conditions), "conditions",
+             f"some of {', '.join(CONDITIONS)}, each optionally with readings @{'+'.join(READINGS)}")
         need(len(set(self.conditions)) == len(self.conditions), "conditions", "distinct names")
         need(checks.is_int(self.seed, 0), "seed", "an integer >= 0")
         need(checks.is_int(self.seed_offset, 0), "seed_offset", "an integer >= 0")
@@ -151,6 +162,7 @@ class SweepConfig:
         dev = rec.get("devices", "all")
         rec["devices"] = None if dev in (None, "all") else int(dev)
         rec["lira_overrides"] = dict(rec.get("lira_overrides") or {})
+        rec["env_overrides"] = dict(rec.get("env_overrides") or {})
         rec["eval_planner"] = dict(rec.get("eval_planner") or {})
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(rec) - names)
@@ -172,7 +184,8 @@ class SweepConfig:
             f"  training physics: {names[train_b]}; test physics: {names[eval_b]}; JAX on "
             f"{jax.default_backend()} ({jax.local_device_count()} device{'s' if jax.local_device_count() > 1 else ''})",
             f"  output: {os.path.abspath(self.out)}",
-        ] + ([f"  --set {', '.join(f'{k}={v}' for k, v in self.lira_overrides.items())}"] if self.lira_overrides else []))
+        ] + ([f"  --set {', '.join(f'{k}={v}' for k, v in self.lira_overrides.items())}"] if self.lira_overrides else [])
+          + ([f"  --env {', '.join(f'{k}={v}' for k, v in self.env_overrides.items())}"] if self.env_overrides else []))
 
 
 # fields fixed by the task and the normalization, never set from the command line
@@ -216,6 +229,29 @@ def parse_overrides(items, conditions) -> dict:
             lira.preset(c, 26, 4, 3, **task_overrides("tail3", out))
         except (ValueError, TypeError) as e:
             raise UsageError(f"--set {', '.join(items)} with condition {c}: {e}")
+    return out
+
+
+#: WormConfig fields that --env may not change (the task is --task; the episode length is the preset's)
+_ENV_FIXED = ("task", "episode_length")
+
+
+def parse_env_overrides(items) -> dict:
+    """``["tail_torque_ratio=0.25", ...]`` → WormConfig field values, checked by WormConfig itself (UsageError)."""
+    import envs.worm as worm
+
+    out: dict = {}
+    fields = {f.name for f in dataclasses.fields(worm.WormConfig)} - set(_ENV_FIXED)
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in fields:
+            raise UsageError(f"--env {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+        out[name] = _parse_value(value)
+    try:
+        worm.WormConfig(**out)
+    except (ValueError, TypeError) as e:
+        raise UsageError(f"--env {' '.join(items)}: {e}") from None
     return out
 
 
@@ -288,7 +324,7 @@ def _preset_help() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from lira_jax.lira import CONDITIONS
+    from lira_jax.lira import CONDITIONS, READINGS
 
     p = argparse.ArgumentParser(
         prog="python -m lira_jax.sweep",
@@ -299,7 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="smoke (seconds), quick (the default: minutes on a CPU), paper (the paper's protocol, a GPU job)")
     p.add_argument("--task", default="tail3", choices=TASKS + ("all",), help="worm task (default tail3)")
     p.add_argument("--conditions", default="nominal,full,proposal",
-                   help=f"comma-separated, from: {', '.join(CONDITIONS)} (default nominal,full,proposal)")
+                   help=f"comma-separated, from: {', '.join(CONDITIONS)} (default nominal,full,proposal); a condition "
+                        f"with readings of the paper, e.g. proposal@clip+mean, trains in the same program with the "
+                        f"base condition's random numbers (readings: {', '.join(READINGS)}; docs/deviations.md)")
     p.add_argument("--seeds", type=checks.int_arg("--seeds"), default=None,
                    help="seeds per condition (default: the preset's)")
     p.add_argument("--seed-offset", type=checks.int_arg("--seed-offset", 0), default=0,
@@ -328,6 +366,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override a LiRAConfig field of every condition, e.g. --set rho=1.0 (repeatable; recorded "
                         "in sweep.json and the checkpoints)")
+    p.add_argument("--env", action="append", default=[], metavar="FIELD=VALUE", dest="env_overrides",
+                   help="override an envs.worm.WormConfig field of the task, e.g. --env tail_torque_ratio=0.25 (the "
+                        "disturbance's strength; repeatable; recorded in sweep.json and the checkpoints)")
     p.add_argument("--eval-planner", action="append", default=[], metavar="FIELD=VALUE",
                    help="test the trained models with an AccelMPPIConfig field changed, e.g. warm_start_ratio=1.0 "
                         "(repeatable; written beside eval.json, reported in its own table)")
@@ -342,14 +383,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args) -> SweepConfig:
     """The SweepConfig of parsed arguments, every value checked (UsageError)."""
-    from lira_jax.lira import CONDITIONS
+    from lira_jax.lira import parse_condition
 
     conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
     if not conds:
         raise UsageError("--conditions: give at least one condition")
-    bad = [c for c in conds if c not in CONDITIONS]
-    if bad:
-        raise UsageError(f"--conditions: unknown {', '.join(bad)}; allowed: {', '.join(CONDITIONS)}")
+    for c in conds:
+        try:
+            parse_condition(c)
+        except ValueError as e:
+            raise UsageError(f"--conditions: {e}") from None
     if len(set(conds)) != len(conds):
         raise UsageError(f"--conditions: duplicates in {args.conditions!r}")
     if args.devices != "all" and not (args.devices.isdigit() and int(args.devices) >= 1):
@@ -361,6 +404,7 @@ def config_from_args(args) -> SweepConfig:
     if pre.buffer_capacity == 0:
         pre = dataclasses.replace(pre, buffer_capacity=pre.episodes * pre.episode_length)
     overrides = parse_overrides(args.overrides, conds)
+    env_overrides = parse_env_overrides(args.env_overrides)
     eval_planner = parse_eval_planner(args.eval_planner, pre)
     if eval_planner and args.no_eval:
         raise UsageError("--eval-planner with --no-eval: --eval-planner changes the test, which --no-eval skips")
@@ -370,7 +414,7 @@ def config_from_args(args) -> SweepConfig:
                            out=args.out, matmul_precision=args.matmul_precision, normalize=not args.no_normalize,
                            devices=None if args.devices == "all" else int(args.devices),
                            tensorboard=args.tensorboard, eval_reserve=args.eval_reserve, lira_overrides=overrides,
-                           eval_planner=eval_planner)
+                           env_overrides=env_overrides, eval_planner=eval_planner)
     except ValueError as e:
         raise UsageError(str(e)) from None
 
@@ -433,7 +477,8 @@ def agent_keys(seed: int, labels):
     for lab in labels:
         init.append(jax.random.fold_in(jax.random.key(seed), lab["seed"]))
         k = jax.random.fold_in(jax.random.key(seed + 1), TASKS.index(lab["task"]))
-        k = jax.random.fold_in(jax.random.fold_in(k, CONDITIONS.index(lab["condition"])), lab["seed"])
+        base = lab["condition"].partition("@")[0]  # a reading keeps its base condition's random numbers
+        k = jax.random.fold_in(jax.random.fold_in(k, CONDITIONS.index(base)), lab["seed"])
         train_k.append(jax.random.fold_in(k, 0))
         eval_k.append(jax.random.fold_in(k, 1))
     stack = jax.numpy.stack
@@ -449,8 +494,9 @@ def groups_of(conditions, obs_dim, action_dim, disturbance_dim, **overrides):
     for c in conditions:
         cfg = lira.preset(c, obs_dim, action_dim, disturbance_dim, **overrides)
         key = cfg.structure()
+        base = c.partition("@")[0]
         if key not in names:
-            names[key] = c if c in ("no_rnf", "no_hrg", "proposal_state") else "main"
+            names[key] = base if base in ("no_rnf", "no_hrg", "proposal_state") else "main"
         groups.setdefault(names[key], []).append((c, cfg))
     return groups
 
@@ -547,8 +593,8 @@ def group_setups(cfg: SweepConfig, tasks=None):
         raise DeviceError(f"--devices {want}: only {len(local)} local devices are visible "
                           f"({', '.join(d.device_kind for d in local)})")
     for task in (cfg.tasks if tasks is None else tasks):
-        env = worm.make(task, train_b)
-        env_eval = env if eval_b == train_b else worm.make(task, eval_b)
+        env = worm.make(task, train_b, **cfg.env_overrides)
+        env_eval = env if eval_b == train_b else worm.make(task, eval_b, **cfg.env_overrides)
         overrides = worm.normalization(task) if cfg.normalize else {}
         overrides.update(task_overrides(task, cfg.lira_overrides))
         groups = groups_of(cfg.conditions, env.obs_size, env.action_size, env.disturbance_size, **overrides)

@@ -34,7 +34,8 @@ from lira_jax.rollout import (Rollout, check_keys, eval_policy, fold_in, planner
 
 COLLECTORS = ("host", "jit")
 #: the episode means of ``lira.Learner.train_step``'s metrics that every metrics row holds
-METRIC_KEYS = ("loss", "l_m", "l_a", "gap", "lambda", "gamma", "slack", "residual", "kl", "mmb_mean", "mmb_mid")
+METRIC_KEYS = ("loss", "l_m", "l_a", "gap", "lambda", "gamma", "slack", "residual", "kl", "mmb_mean", "mmb_mid",
+               "upd_rnf", "upd_adv")
 
 
 class Transition(NamedTuple):

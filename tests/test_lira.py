@@ -374,3 +374,55 @@ def test_the_guards_predicate_is_computed_once_not_per_leaf(shared):
     checks = hlo.count(" is-finite(")
     leaves = sum(1 for x in jax.tree.leaves((st.params, st.opt_state)) if jnp.issubdtype(x.dtype, jnp.inexact))
     assert 0 < checks <= 3 * leaves, (checks, leaves)
+
+
+def test_clip_reaches_the_bounds_and_comes_back_where_squmoid_cannot(shared):
+    """bounded_repr="clip": λ starts at λ_init, reaches exactly 1 under a residual that stays positive (ρ set below
+    any gap), and falls again when it turns negative (ρ large); Squmoid's λ never reaches 1. One program (a number)."""
+    L, _ = shared
+    hypers = lira.stack_hypers([lira.preset("proposal", OBS, ACT, DIST, bounded_repr=r).hyper()
+                                for r in ("clip", "squmoid")])
+    hypers = hypers.replace(rho=jnp.full(2, -5.0))  # δ = gap + 5 + Δ > 0: λ must rise
+    states = jax.vmap(L.init)(jax.random.split(jax.random.key(30), 2), hypers)
+    np.testing.assert_allclose(np.asarray(states.params["lambda"]), [0.5, 0.0], atol=1e-6)  # raw values
+    batches = jax.tree.map(lambda *x: jnp.stack(x), *[_batch(k) for k in jax.random.split(jax.random.key(31), 700)])
+
+    def run(st, bs):
+        return jax.lax.scan(L.train_step, st, bs)
+
+    run = jax.jit(jax.vmap(run, in_axes=(0, None)))
+    states, m = run(states, batches)
+    lam = np.asarray(m["lambda"])
+    assert lam[0, -1] == 1.0 and np.all(lam[0] <= 1.0) and lam[1, -1] < 1.0
+    assert np.all(np.asarray(m["upd_rnf"]) >= 0) and float(m["upd_adv"][0, 0]) > 0
+    high = states.replace(hyper=states.hyper.replace(rho=jnp.full(2, 100.0)))  # δ < 0: λ must fall
+    _, m2 = run(high, jax.tree.map(lambda x: x[:300], batches))
+    lam2 = np.asarray(m2["lambda"])
+    assert lam2[0, -1] < 0.9  # the way back is open: the raw value is λ itself
+    assert lam2[1, -1] > lam2[0, -1]  # Squmoid's saturated λ moves back far more slowly
+
+
+def test_the_mean_gap_is_the_sum_over_the_gaps_dimensions_and_leaves_the_likelihoods(shared):
+    """gap_reduction="mean": the constraint's gap is the summed gap over the dimensions of y (with gap_exclude:
+    the ones left) divided by their number; ℓ^m and ℓ^a are unchanged."""
+    L, _ = shared
+    st = L.init(jax.random.key(32))
+    b = _batch(jax.random.key(33))
+    for ex in ((), (1,)):
+        cfg_sum = lira.preset("proposal", OBS, ACT, DIST, gap_exclude=ex)
+        cfg_mean = lira.preset("proposal", OBS, ACT, DIST, gap_exclude=ex, gap_reduction="mean")
+        dims = OBS + 1 - len(ex)
+        assert float(cfg_mean.hyper().gap_scale) == pytest.approx(1.0 / dims)
+        Lx = lira.learner(cfg_sum)
+        _, m_sum = Lx.loss(st.params, cfg_sum.hyper(), b)
+        _, m_mean = Lx.loss(st.params, cfg_mean.hyper(), b)
+        assert float(m_mean["gap"]) == pytest.approx(float(m_sum["gap"]) / dims, rel=1e-5)
+        for k in ("l_m", "l_a", "kl"):
+            assert float(m_mean[k]) == float(m_sum[k])
+        t_sum = Lx.constraint_terms(st.params, cfg_sum.hyper(), b)
+        t_mean = Lx.constraint_terms(st.params, cfg_mean.hyper(), b)
+        np.testing.assert_allclose(np.asarray(t_mean["gap"]), np.asarray(t_sum["gap"]) / dims, rtol=1e-5)
+    with pytest.raises(ValueError, match="LiRAConfig.gap_reduction"):
+        lira.preset("proposal", OBS, ACT, DIST, gap_reduction="max")
+    with pytest.raises(ValueError, match="LiRAConfig.bounded_repr"):
+        lira.preset("proposal", OBS, ACT, DIST, bounded_repr="tanh")

@@ -15,7 +15,7 @@ from test_train import _rows
 def test_cli_rejects_bad_arguments_before_compiling(capsys):
     from lira_jax import sweep
 
-    for bad, needle in ((["--task", "tail5"], "--task"), (["--conditions", "nominal,adv"], "unknown adv"),
+    for bad, needle in ((["--task", "tail5"], "--task"), (["--conditions", "nominal,adv"], "unknown 'adv'"),
                         (["--seeds", "0"], "--seeds"), (["--preset", "huge"], "--preset"),
                         (["--backend", "gpu"], "--backend"), (["--conditions", "full,full"], "duplicates"),
                         (["--time-limit", "nan"], "--time-limit"), (["--time-limit", "inf"], "--time-limit"),
@@ -158,4 +158,48 @@ def test_the_start_block_says_what_will_run(tmp_path):
     help_text = " ".join(sweep.build_parser().format_help().split())
     assert "paper: 12 seeds, 200 episodes of 500 steps, 1024 candidates" in help_text
     n_options = sum(1 for a in sweep.build_parser()._actions if a.option_strings and a.dest != "help")
-    assert n_options <= 22
+    assert n_options <= 23
+
+
+def test_env_overrides_reach_the_task_and_the_fingerprint(tmp_path, capsys):
+    """--env FIELD=VALUE changes an envs.worm.WormConfig field of the task (the disturbance's strength, the observed
+    previous disturbance); WormConfig checks it before anything runs; it is part of every group's fingerprint."""
+    from lira_jax import sweep
+
+    args = sweep.parse_args(SMOKE_ARGS + ["--out", str(tmp_path), "--env", "tail_torque_ratio=0.25",
+                                          "--env", "prev_disturbance=estimate"])
+    assert args.config.env_overrides == {"tail_torque_ratio": 0.25, "prev_disturbance": "estimate"}
+    g = next(sweep.group_setups(args.config))
+    assert g.env.tail_max_torque == pytest.approx(0.25 * g.env.head_max_torque)
+    assert g.fingerprint["env"]["tail_torque_ratio"] == 0.25 and g.fingerprint["env"]["prev_disturbance"] == "estimate"
+    assert sweep.SweepConfig.from_record(json.loads(json.dumps(args.config.record()))) == args.config
+    for bad, needle in ((["--env", "tail_torque_ratio=-1"], "WormConfig.tail_torque_ratio"),
+                        (["--env", "task=tail2"], "FIELD one of"), (["--env", "bogus=1"], "FIELD one of")):
+        with pytest.raises(SystemExit) as e:
+            sweep.parse_args(SMOKE_ARGS + bad)
+        assert e.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_a_condition_with_readings_shares_the_program_and_the_random_numbers_of_its_base(tmp_path, capsys):
+    """proposal@clip+mean is Proposal with the clip and mean readings: one group with plain Proposal (the readings
+    are numbers), the same keys (paired seeds: the same initial networks and random streams), its own hypers."""
+    import jax
+
+    from lira_jax import lira, sweep
+
+    cfg = sweep.parse_args(SMOKE_ARGS + ["--out", str(tmp_path), "--conditions",
+                                         "proposal,proposal@clip,proposal@clip+mean"]).config
+    groups = list(sweep.group_setups(cfg))
+    assert [g.name for g in groups] == ["main"] and [lab["condition"] for lab in groups[0].labels] == [
+        "proposal", "proposal@clip", "proposal@clip+mean"]
+    g = groups[0]
+    k = jax.random.key_data
+    assert (k(g.run_keys[0]) == k(g.run_keys[1])).all() and (k(g.init_keys[0]) == k(g.init_keys[2])).all()
+    np.testing.assert_array_equal(np.asarray(g.hypers.clip_bounded), [0.0, 1.0, 1.0])
+    assert float(g.hypers.gap_scale[2]) == pytest.approx(1.0 / (g.env.obs_size + 1))
+    assert g.fingerprint["lira"]["proposal@clip+mean"]["bounded_repr"] == "clip"
+    assert lira.parse_condition("no_rnf@mean") == ("no_rnf", {"gap_reduction": "mean"})
+    for bad in ("proposal@", "proposal@tanh", "proposal@clip+clip", "nominal@"):
+        with pytest.raises(SystemExit):
+            sweep.parse_args(SMOKE_ARGS + ["--conditions", bad])
+        assert "readings after '@'" in capsys.readouterr().err

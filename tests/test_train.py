@@ -351,3 +351,15 @@ def test_host_driver_on_a_two_axis_batch_with_test_disturbances():
     assert shapes == [] and np.all(np.asarray(carry) == 1) and ro.obs.shape == (1, a * e, env.obs_size)
     with pytest.raises(ValueError, match="one key per episode"):
         rollout.rollout_host(env, step_fn, jnp.ones(a), keys[:, :2], (a, e), 1)
+
+
+def test_a_checkpoint_from_before_a_hyperparameter_existed_takes_its_value_from_the_run():
+    """Restoring fills hyperparameter leaves the saved state lacks (added to LiRAHyper since) from the fresh state,
+    whose config the fingerprint matched at their defaults; nothing else is filled."""
+    from lira_jax.checkpoint import _with_new_hypers
+
+    like = {"lira": {"hyper": {"rho": 1.5, "clip_bounded": 0.0}, "params": {"w": 1}}, "planner": {"m": 0}}
+    saved = {"lira": {"hyper": {"rho": 2.0}, "params": {"w": 3}}, "planner": {"m": 5}}
+    assert _with_new_hypers(like, saved) == {"lira": {"hyper": {"rho": 2.0, "clip_bounded": 0.0}, "params": {"w": 3}},
+                                             "planner": {"m": 5}}
+    assert _with_new_hypers(like, {"lira": {"params": {}}}) == {"lira": {"params": {}}}  # no other key appears

@@ -434,3 +434,31 @@ print("CHECKED", __import__("os").environ["MUJOCO_GL"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "CHECKED egl" in proc.stdout
     assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
+def test_the_estimated_previous_disturbance_follows_the_applied_one(backend):
+    """prev_disturbance="estimate": the observation's tail torques come from inverse dynamics over the control
+    step's last physics step; on random commands they equal the applied ones to ~1e-5 (native, float64) or ~1e-3
+    (MJX, float32) of the maximum torque; everything else in the observation is the command mode's."""
+    envs_ = {m: worm.make("tail3", backend, prev_disturbance=m) for m in ("command", "estimate")}
+    sl = worm.observation_layout("tail3")["prev_disturbance"]
+    rng = np.random.default_rng(0)
+    n = 4
+    states = {m: e.reset_batch(jax.random.key(0), n) for m, e in envs_.items()}
+    errs = []
+    for t in range(30):
+        a = rng.uniform(-1, 1, (n, 4))
+        d = np.clip(rng.normal(0, 0.3, (n, 3)), -1, 1)
+        states = {m: envs_[m].step_batch(states[m], a, d) for m in states}
+        est, cmd = np.asarray(states["estimate"].obs), np.asarray(states["command"].obs)
+        tol = 1e-9 if backend == "mujoco" else 1e-4  # MJX: float32, the control step compiled in two parts
+        np.testing.assert_allclose(np.delete(est, np.r_[sl], axis=1), np.delete(cmd, np.r_[sl], axis=1),
+                                   rtol=tol, atol=tol)
+        np.testing.assert_allclose(cmd[:, sl], d, rtol=1e-6, atol=1e-6)
+        errs.append(est[:, sl] - d)
+    rmse = float(np.sqrt(np.mean(np.square(errs))))
+    assert rmse < (1e-4 if backend == "mujoco" else 2e-2), rmse
+    assert rmse > 0  # an estimate, not a copy
+    with pytest.raises(ValueError, match="WormConfig.prev_disturbance"):
+        worm.make("tail3", backend, prev_disturbance="sensor")

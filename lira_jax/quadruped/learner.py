@@ -304,7 +304,7 @@ def make(config: QuadrupedConfig = None) -> QuadrupedLearner:
 #: Metric names of ``train_step`` / ``replay_epoch`` (LiRA's with ``lira_`` for its total loss).
 METRIC_KEYS = ("loss", "lira_loss", "l_m", "l_a", "gap", "lambda", "gamma", "slack", "residual", "kl",
                "mmb_mean", "mmb_mid", "qvae_loss", "qvae_rec", "qvae_dq", "qvae_kl", "qvae_log_w", "qvae_w",
-               "qvae_scale", "qvae_active", "qvae_rmse")
+               "qvae_scale", "qvae_active", "qvae_rmse", "upd_rnf", "upd_adv")
 
 
 def _metrics(total, m_q, m_l):
