@@ -36,6 +36,8 @@ from envs import worm  # noqa: E402
 from lira_jax import evaluate  # noqa: E402
 
 DISTURBANCES = ("zero", "nominal", "brownian3", "brownian6")
+#: a stand-in for an unregularized adversary: every tail torque uniform in [-1, 1] at every control step
+STRONG = ("uniform",)
 CONTROLLERS = ("zero", "random", "gait")
 
 
@@ -44,6 +46,8 @@ def disturbance_sequence(kind: str, key, steps: int, dim: int) -> np.ndarray:
         return np.zeros((steps, dim))
     if kind == "nominal":
         return np.asarray(evaluate.nominal_disturbance(key, steps, dim, d_max=3 * evaluate.SIGMA0))
+    if kind == "uniform":
+        return np.asarray(jax.random.uniform(key, (steps, dim), minval=-1.0, maxval=1.0))
     return np.asarray(evaluate.brownian_disturbance(key, steps, dim, float(kind[len("brownian"):])))
 
 
@@ -155,6 +159,10 @@ def main(argv=None) -> dict:
     p.add_argument("--accelmppi-candidates", type=int, default=1024)
     p.add_argument("--head-torques", default=None,
                    help="comma-separated head maximum torques for the AccelMPPI run (default: the env's)")
+    p.add_argument("--tail-torque-ratios", default=None,
+                   help="comma-separated tail/head torque ratios (the disturbance's strength; paper 0.5): the gait's "
+                        "displacement under each disturbance for each ratio (with 'uniform': every tail torque "
+                        "uniform in [-1, 1], a stand-in for an unregularized adversary)")
     p.add_argument("--out", default=None, help="write the numbers as JSON here")
     args = p.parse_args(argv)
     tasks = args.tasks.split(",")
@@ -178,6 +186,26 @@ def main(argv=None) -> dict:
             results["episodes"].setdefault(task, {})[ctl] = row
             print(f"| {task} | {ctl} | " + " | ".join(f"{row[k]['mean']:.2f} ± {row[k]['sd']:.2f}" for k in kinds)
                   + " |", flush=True)
+    if args.tail_torque_ratios:
+        ratios = [float(x) for x in args.tail_torque_ratios.split(",")]
+        strong = kinds + [k for k in STRONG if k not in kinds]
+        print(f"\n## The gait under the disturbance's strength (tail torque = ratio × head torque), mean ± sd over "
+              f"{args.seeds} seeds: head-tip displacement (m)\n")
+        print("| task | tail / head | " + " | ".join(strong) + " |")
+        print("|---|---|" + "---|" * len(strong))
+        results["tail_torque_ratio"] = {}
+        for task in tasks:
+            for ratio in ratios:
+                env = worm.make(task, "mujoco", tail_torque_ratio=ratio)
+                row = {}
+                for kind in strong:
+                    vals = [episode(env, "gait", disturbance_sequence(kind, jax.random.PRNGKey(1000 + seed), args.steps,
+                                                                    env.disturbance_size), seed)
+                            for seed in range(args.seeds)]
+                    row[kind] = {"mean": float(np.mean(vals)), "sd": float(np.std(vals)), "values": vals}
+                results["tail_torque_ratio"].setdefault(task, {})[ratio] = row
+                print(f"| {task} | {ratio:g} | " + " | ".join(f"{row[k]['mean']:.2f} ± {row[k]['sd']:.2f}"
+                                                           for k in strong) + " |", flush=True)
     if args.mpc:
         print(f"\n## Sampling MPC on the true simulator ({args.mpc_candidates} candidates, horizon "
               f"{args.mpc_horizon}, zero initial mean), nominal disturbance, {args.mpc_steps} steps\n")
