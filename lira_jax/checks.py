@@ -44,17 +44,19 @@ def fields(obj) -> Callable[[bool, str, Any], None]:
 
 
 def arg(name: str, cast: Callable[[str], Any], ok: Callable[[Any], bool], allowed: str):
-    """An ``argparse`` type: ``cast(text)``, then ``ok(value)``; otherwise ``name: got TEXT; allowed: ALLOWED``."""
+    """An ``argparse`` type: ``cast(text)``, then ``ok(value)``; otherwise ``got TEXT; allowed: ALLOWED`` (argparse
+    puts ``argument NAME:`` in front; ``name`` labels the type in ``--help`` errors)."""
 
     def parse(text: str):
         try:
             v = cast(text)
         except (TypeError, ValueError):
-            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: {allowed}") from None
+            raise argparse.ArgumentTypeError(f"got {text!r}; allowed: {allowed}") from None
         if not ok(v):
-            raise argparse.ArgumentTypeError(f"{name}: got {text!r}; allowed: {allowed}")
+            raise argparse.ArgumentTypeError(f"got {text!r}; allowed: {allowed}")
         return v
 
+    parse.__name__ = name
     return parse
 
 
