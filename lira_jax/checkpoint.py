@@ -309,8 +309,7 @@ class RunCheckpointer:
         lacks a field that ``config`` has at its default value still resumes (it was written before the field
         existed). ``async_save``: ``save`` returns once the state is copied to host memory and orbax writes it in a
         background thread while training goes on; another thread writes its digest as soon as orbax has committed
-        it. ``log``: where the one-line notes
-        about set-aside checkpoints go (default: standard error)."""
+        it. ``log``: where the one-line notes about set-aside checkpoints go (default: standard error)."""
         # orbax refuses relative paths (tensorstore kvstore specs are absolute); a user's --out may be relative
         directory = os.path.abspath(os.fspath(directory))
         self.directory = directory
