@@ -36,6 +36,7 @@ import orbax.checkpoint as ocp
 from flax import serialization
 
 from lira_jax import buffer as buffer_lib
+from lira_jax import distributed as dist
 
 
 class ConfigMismatchError(ValueError):
@@ -260,6 +261,20 @@ def _trim_buffers(buffers: buffer_lib.Buffer):
             "ring_capacity": np.asarray(buffer_lib.stacked_capacity(buffers))}
 
 
+def _trim_buffers_global(buffers: buffer_lib.Buffer):
+    """:func:`_trim_buffers` of buffers sharded over several processes: global arrays (each process writes its
+    agents' rows), and the row count every process agrees on."""
+    n = int(np.max(dist.gather(buffers.size))) if buffers.size.size else 0
+    data = jax.tree.map(lambda x: x[:, :max(n, 1)], buffers.data)
+    return {"data": serialization.to_state_dict(data), "size": buffers.size, "pos": buffers.pos,
+            "ring_capacity": np.asarray(buffer_lib.stacked_capacity(buffers))}, max(n, 1)
+
+
+def _abstract(tree):
+    """Restore targets: each leaf's shape, dtype and sharding."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), tree)
+
+
 def _untrim_buffers(saved, like: buffer_lib.Buffer) -> buffer_lib.Buffer:
     """Rebuild full-capacity buffers. Same capacity: exact. Another capacity (a run extended with more
     episodes): rows are re-laid oldest-first, which needs every agent's rows to fit."""
@@ -360,6 +375,13 @@ class RunCheckpointer:
                 + ". Use a new --out directory, or rerun with the original settings.")
         return meta
 
+    def _check_layout(self, episode: int, meta: dict) -> None:
+        if meta.get("processes", 1) != dist.count():
+            raise ConfigMismatchError(
+                f"checkpoint {episode} in {self.directory} was written by {meta.get('processes', 1)} process(es); "
+                f"this run has {dist.count()}. Resume with the same number of processes (the agents' numbers do "
+                "not depend on it, but a checkpoint's shards are laid out by it)")
+
     def latest_readable(self) -> Optional[tuple[int, dict]]:
         """``(episode, meta)`` of the newest checkpoint whose metadata reads and matches our config (checked
         without reading its arrays; ConfigMismatchError otherwise), or ``None`` when there is no checkpoint.
@@ -370,6 +392,7 @@ class RunCheckpointer:
                 meta = self.read_meta(ep)
             except CheckpointError:
                 continue
+            self._check_layout(ep, meta)
             return ep, self.check_config(ep, meta)
         if eps:
             raise NoVerifiedCheckpoint(f"{self.directory}: none of the checkpoints {eps} can be read; start the run "
@@ -382,16 +405,22 @@ class RunCheckpointer:
         Everything is copied to host memory before this returns (the caller may go on changing ``history``);
         with ``async_save`` the write continues in the background unless ``wait``."""
         self._seal()
-        tree = serialization.to_state_dict(jax.device_get(state))
-        trimmed = _trim_buffers(buffers)
+        if dist.count() > 1:  # global arrays: orbax writes every process's shards
+            tree = serialization.to_state_dict(state)
+            trimmed, rows = _trim_buffers_global(buffers)
+        else:
+            tree = serialization.to_state_dict(jax.device_get(state))
+            trimmed = _trim_buffers(buffers)
+            rows = int(jax.tree.leaves(trimmed["data"])[0].shape[1])
         meta = {"fingerprint": self.fingerprint, "config": json.loads(json.dumps(self.config, default=str)),
                 "episode": int(episode), "key_data": np.asarray(jax.random.key_data(key)).tolist(),
                 "history": _json_roundtrip([dict(row) for row in history]), "extra": dict(extra or {}),
-                "verified_by": _DIGEST_FORMAT}
+                "verified_by": _DIGEST_FORMAT, "buffer_rows": rows, "processes": dist.count()}
         self._mgr.save(int(episode), args=ocp.args.Composite(
             state=ocp.args.StandardSave(tree), buffers=ocp.args.StandardSave(trimmed),
             meta=ocp.args.JsonSave(meta)), force=True)
-        self._sealing = self._hasher.submit(self._seal_when_committed, int(episode))
+        if dist.is_primary():  # the primary commits the step once every process has written its part
+            self._sealing = self._hasher.submit(self._seal_when_committed, int(episode))
         if wait:
             self.wait()
 
@@ -409,8 +438,10 @@ class RunCheckpointer:
             future.result()
 
     def wait(self):
-        """Block until a background write has been committed and sealed by its digest."""
+        """Block until a background write has been committed and sealed by its digest (on every process)."""
+        self._mgr.wait_until_finished()
         self._seal()
+        dist.barrier(f"sealed {self.directory}")
 
     def restore(self, episode: int, state_like, buffers_like: buffer_lib.Buffer):
         """(state, buffers, key, meta) of ``episode``, shaped like the given fresh state and buffers, after checking
@@ -419,12 +450,17 @@ class RunCheckpointer:
         come from ``state_like`` and the buffers are ``buffers_like``."""
         self._seal()  # a write of this checkpointer's own is complete first
         meta = self.check_config(episode)
+        self._check_layout(episode, meta)
         if meta.get("verified_by"):
-            verify(self._step_dir(episode))  # before orbax opens a file that may be damaged
+            self._verify_everywhere(episode)  # before orbax opens a file that may be damaged
         else:
             self.log(f"checkpoint {episode} in {self.directory} was written before checkpoints carried a digest: "
                      "resuming it unverified")
         eval_only = bool(meta.get("extra", {}).get("eval_only"))
+        if dist.count() > 1:
+            if eval_only:
+                raise CheckpointError("it is evaluation-only, which a run over several processes cannot open")
+            return self._restore_global(episode, meta, state_like, buffers_like)
         items = dict(state=ocp.args.StandardRestore())
         if not eval_only:
             items["buffers"] = ocp.args.StandardRestore()
@@ -441,6 +477,46 @@ class RunCheckpointer:
             key = jax.random.wrap_key_data(jnp.asarray(meta["key_data"], jnp.uint32))
         except (KeyError, ValueError, TypeError) as e:
             raise CheckpointError(f"its content does not fit this run ({_summary(e)})") from None
+        return state, buffers, key, meta
+
+    def _verify_everywhere(self, episode: int) -> None:
+        """:func:`verify` on the primary (the folder is shared); every process gets its verdict."""
+        error = ""
+        if dist.is_primary():
+            try:
+                verify(self._step_dir(episode))
+            except CheckpointError as e:
+                error = ("U" if isinstance(e, Unsealed) else "D") + str(e)
+        if dist.count() > 1:
+            code = np.frombuffer(error.encode()[:512].ljust(512), np.uint8)
+            error = bytes(np.asarray(dist.from_primary(code), np.uint8)).decode(errors="replace").rstrip()
+        if error:
+            raise (Unsealed if error[0] == "U" else CheckpointError)(error[1:])
+
+    def _restore_global(self, episode: int, meta: dict, state_like, buffers_like: buffer_lib.Buffer):
+        """Restore into global arrays laid out like ``state_like`` and ``buffers_like`` (several processes)."""
+        cap = buffer_lib.stacked_capacity(buffers_like)
+        rows = int(meta.get("buffer_rows", 0))
+        if not 0 < rows <= cap:
+            raise CheckpointError(f"its buffers hold {rows} rows, which a buffer of {cap} rows across processes "
+                                  "cannot take (extend a run in one process)")
+        like_buf = {"data": serialization.to_state_dict(jax.tree.map(lambda x: x[:, :rows], buffers_like.data)),
+                    "size": buffers_like.size, "pos": buffers_like.pos,
+                    "ring_capacity": np.asarray(cap)}
+        args = ocp.args.Composite(
+            state=ocp.args.StandardRestore(_abstract(serialization.to_state_dict(state_like))),
+            buffers=ocp.args.StandardRestore(_abstract(like_buf)))
+        try:
+            restored = self._mgr.restore(episode, args=args)
+        except Exception as e:  # noqa: BLE001
+            raise CheckpointError(f"its arrays cannot be read ({_summary(e)})") from None
+        if int(np.asarray(restored["buffers"]["ring_capacity"])) != cap:
+            raise CheckpointError(f"its buffers have another capacity than {cap} rows (extend a run in one process)")
+        state = serialization.from_state_dict(state_like, restored["state"])
+        data = jax.tree.map(lambda like, x: jnp.zeros_like(like).at[:, :rows].set(x), buffers_like.data,
+                            serialization.from_state_dict(buffers_like.data, restored["buffers"]["data"]))
+        buffers = buffer_lib.Buffer(data=data, size=restored["buffers"]["size"], pos=restored["buffers"]["pos"])
+        key = jax.random.wrap_key_data(jnp.asarray(meta["key_data"], jnp.uint32))
         return state, buffers, key, meta
 
     def restore_latest(self, state_like, buffers_like: buffer_lib.Buffer):
@@ -467,10 +543,12 @@ class RunCheckpointer:
 
     def _set_aside(self, episode: int) -> str:
         dest_dir = os.path.join(os.path.dirname(self.directory), "rejected_checkpoints")
-        os.makedirs(dest_dir, exist_ok=True)
         dest = os.path.join(dest_dir, f"{episode}-{time.strftime('%Y%m%dT%H%M%S')}")
         self._mgr.close()
-        os.replace(self._step_dir(episode), dest)
+        if dist.is_primary():  # the folder is shared: one process moves it
+            os.makedirs(dest_dir, exist_ok=True)
+            os.replace(self._step_dir(episode), dest)
+        dist.barrier(f"set aside {self.directory}/{episode}")
         self._mgr = self._open()
         return dest
 

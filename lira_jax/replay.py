@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lira_jax import buffer as buffer_lib
+from lira_jax import distributed as dist
 from lira_jax.lira import COUNTED_METRICS
 
 
@@ -54,7 +55,7 @@ def make_epoch(train_step: Callable, make_batch: Callable, metric_keys: Sequence
     permute = jax.jit(jax.vmap(buffer_lib.epoch_permutation) if agents_axis else buffer_lib.epoch_permutation)
 
     def epoch(state, buf: buffer_lib.Buffer, key):
-        size = int(jax.device_get(buf.size[0] if agents_axis else buf.size))
+        size = int(np.asarray(dist.to_local(buf.size)).reshape(-1)[0])  # every agent holds as many rows
         perm = permute(key, buf)
         nb = buffer_lib.num_minibatches(size, batch_size)
         shape = (jax.tree.leaves(buf.size)[0].shape[0],) if agents_axis else ()
@@ -64,7 +65,7 @@ def make_epoch(train_step: Callable, make_batch: Callable, metric_keys: Sequence
         while start < nb:
             n = chunk if nb - start >= chunk else small
             state, sums, c = chunks[n](state, buf, perm, jnp.int32(start))
-            sums, c = jax.device_get((sums, c))
+            sums, c = dist.gather((sums, c))  # every agent's, on every process
             for k in total:
                 total[k] = total[k] + np.asarray(sums[k], np.float64)
             count = count + np.asarray(c, np.float64)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lira_jax import agent as agent_lib
+from lira_jax import distributed as multi
 
 
 class Rollout(NamedTuple):
@@ -87,10 +88,18 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
                  disturbances: Optional[np.ndarray] = None, progress: Optional[Callable] = None,
                  mesh=None) -> tuple:
     """Native-MuJoCo driver: ``step_fn`` runs on the device, the env on the host. ``keys`` (shape ``batch_shape``):
-    one key per episode. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances)."""
-    b = int(np.prod(batch_shape))
+    one key per episode. ``disturbances`` [B, T, k] replaces the policy's d (test disturbances).
+
+    With a mesh over several processes each process steps only its block of the agents (``distributed``): the
+    returned Rollout holds that block, the carry stays global."""
     check_keys(keys, batch_shape)
-    env_state = env.reset_batch(fold_in(keys, 0).reshape(b), b)
+    mine = multi.local_agents(mesh, batch_shape[0])
+    local_shape = (mine.stop - mine.start,) + tuple(batch_shape[1:])
+    b = int(np.prod(local_shape))
+    per = int(np.prod(batch_shape[1:]))
+    if disturbances is not None:
+        disturbances = disturbances[mine.start * per:mine.stop * per]
+    env_state = env.reset_batch(fold_in(keys[mine], 0).reshape(b), b)
     obs = np.zeros((steps + 1, b, env.obs_size), np.float32)
     act = np.zeros((steps, b, env.action_size), np.float32)
     dist = np.zeros((steps, b, env.disturbance_size), np.float32)
@@ -100,10 +109,9 @@ def rollout_host(env, step_fn: Callable, carry, keys, batch_shape, steps: int,
     policy_s = env_s = 0.0
     for t in range(steps):
         t0 = time.perf_counter()
-        o = obs[t].reshape(tuple(batch_shape) + (env.obs_size,))
-        o = shard_agents(o, mesh) if mesh is not None else jnp.asarray(o)
+        o = multi.to_global(obs[t].reshape(local_shape + (env.obs_size,)), mesh)
         carry, a, d = step_fn(carry, o, policy_keys, t)
-        a, d = jax.device_get((a, d))  # one synchronisation for both
+        a, d = multi.to_local((a, d))  # one synchronisation for both
         a = a.reshape(b, -1)
         d = d.reshape(b, -1) if disturbances is None else disturbances[:, t]
         t1 = time.perf_counter()
@@ -154,8 +162,20 @@ def agent_mesh(num_agents: int, devices=None):
 
 
 def shard_agents(tree, mesh):
-    """Place every leaf of ``tree`` (leading agent axis) on ``mesh``, split along that axis."""
+    """Place every leaf of ``tree`` (leading agent axis) on ``mesh``, split along that axis. Across processes a host
+    value must be the same on every process (each keeps its own block of it); a global array is resharded."""
     if mesh is None:
         return tree
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("agents"))
-    return jax.device_put(tree, sharding)
+    if multi.count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def one(x):
+        if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(one(jax.random.key_data(x)))
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return x if x.sharding == sharding else jax.device_put(x, sharding)
+        full = np.asarray(x)
+        return jax.make_array_from_callback(full.shape, sharding, lambda index: full[index])
+
+    return jax.tree.map(one, tree)

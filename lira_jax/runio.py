@@ -219,3 +219,10 @@ class InvocationRecord:
         self.row.update(fields, wall_s=time.perf_counter() - self._t0)
         rows = [self.row if r.get("id") == self.row["id"] else r for r in read_jsonl(self.path)]
         write_text_atomic(self.path, "".join(json.dumps(r, default=_json_default) + "\n" for r in rows))
+
+
+class NoRecord:
+    """The record of a process that writes none (not the primary of a run over several processes)."""
+
+    def update(self, **fields) -> None:
+        pass

@@ -16,6 +16,7 @@ no_hrg, proposal_state) form groups of their own. Layout of ``--out``::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Optional
 
 from lira_jax import checks, runio
+from lira_jax import distributed as dist
 
 TASKS = ("tail2", "tail3", "tail4")
 BACKENDS = ("auto", "mujoco", "mjx")
@@ -182,7 +184,9 @@ class SweepConfig:
             f"lira_jax sweep — preset {self.preset}: {', '.join(self.tasks)} × {', '.join(self.conditions)}",
             f"  {self.s.describe()} ({per_task})",
             f"  training physics: {names[train_b]}; test physics: {names[eval_b]}; JAX on "
-            f"{jax.default_backend()} ({jax.local_device_count()} device{'s' if jax.local_device_count() > 1 else ''})",
+            f"{jax.default_backend()} ({jax.local_device_count()} device{'s' if jax.local_device_count() > 1 else ''}"
+            + (f" in each of {dist.count()} processes; {', '.join(f'{t}: {n // dist.count()} agents per process' for t, (n, g) in agents_per_task.items())}"
+               if dist.count() > 1 else "") + ")",
             f"  output: {os.path.abspath(self.out)}",
         ] + ([f"  --set {', '.join(f'{k}={v}' for k, v in self.lira_overrides.items())}"] if self.lira_overrides else [])
           + ([f"  --env {', '.join(f'{k}={v}' for k, v in self.env_overrides.items())}"] if self.env_overrides else []))
@@ -361,6 +365,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "per episode); the test uses MJX on a GPU and native MuJoCo on a CPU")
     p.add_argument("--devices", default="all",
                    help="'all' (default) or N: shard each group's agents over that many local devices")
+    p.add_argument("--distributed", default=None, metavar="auto|HOST:PORT,N,ID",
+                   help="one sweep over several processes (hosts): start it once per process with the coordinator's "
+                        "address, the process count and this process's id, or 'auto' under SLURM / Open MPI "
+                        "(docs/training.md)")
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="jax_default_matmul_precision (default highest: float32, as the PyTorch original)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
@@ -449,6 +457,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = build_parser()
     args = p.parse_args(argv)
     try:
+        if args.distributed is not None:
+            if args.devices != "all":
+                raise UsageError("--distributed uses every device of every process: leave --devices at all")
+            try:
+                dist.initialize(args.distributed)  # before anything else touches JAX's backends
+            except dist.DistributedError as e:
+                raise UsageError(str(e)) from None
         args.config = config_from_args(args)
         check_environment(args.config)
     except UsageError as e:
@@ -607,7 +622,14 @@ def group_setups(cfg: SweepConfig, tasks=None):
                     hypers.append(lcfg.hyper())
             init_keys, run_keys, eval_keys = agent_keys(cfg.seed, labels)
             agent = agent_lib.make(members[0][1], mpc_cfg)
-            mesh = rollout.agent_mesh(len(labels), local[:want]) if want > 1 else None
+            if dist.count() > 1:  # one global mesh over every process's devices, a block of agents each
+                if len(labels) % jax.device_count():
+                    raise DeviceError(f"{task}/{gname}: {len(labels)} agents over {jax.device_count()} devices of "
+                                      f"{dist.count()} processes: each group's agent count must be a multiple of the "
+                                      "device count (change --seeds)")
+                mesh = rollout.agent_mesh(len(labels), jax.devices())
+            else:
+                mesh = rollout.agent_mesh(len(labels), local[:want]) if want > 1 else None
             trainer = train.make_trainer(agent, env, tcfg, mesh=mesh)
             # the episode count (and with it the buffer size of the smaller presets) and the checkpoint
             # interval may change on --resume: a run can be extended
@@ -668,30 +690,50 @@ def run(cfg: SweepConfig, resume: bool = False, progress: bool = True, do_eval: 
     jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
     setups = list(group_setups(cfg))
     os.makedirs(cfg.out, exist_ok=True)
-    with runio.RunLock(cfg.out) as lock:
+    with _one_writer(cfg.out) as lock:
         # refuse before anything is written: a run's sweep.json keeps describing its checkpoints
         found = [train.check_run_dir(g.dir, g.fingerprint, g.fingerprint_defaults, resume=resume,
                                      episodes=cfg.s.episodes) for g in setups]
-        lock.claim()
         per_task = {}
         for g in setups:
             n, k = per_task.get(g.task, (0, 0))
             per_task[g.task] = (n + len(g.labels), k + 1)
-        say = log if log is not None else (lambda line: None)
+        say = log if log is not None and dist.is_primary() else (lambda line: None)
         say(cfg.describe(per_task))
         if resume and all(f is None for f in found):
             say(f"  --resume: {cfg.out} holds no checkpoint yet, so this starts a new run")
-        runio.write_json_atomic(os.path.join(cfg.out, "sweep.json"), cfg.record())
+        if lock is not None:  # the primary process writes the run's shared files
+            lock.claim()
+            runio.write_json_atomic(os.path.join(cfg.out, "sweep.json"), cfg.record())
         device = jax.devices()[0]
         summary = {}
         for task in cfg.tasks:
             # one task at a time: its report is written before the next task's groups run
             for g in (g for g in setups if g.task == task):
                 summary[f"{task}/{g.name}"] = _run_one(g, cfg, resume, progress, do_eval, deadline, device, stop)
-            if do_report:
+            if do_report and dist.is_primary():
                 from lira_jax import report
                 report.write_summary(os.path.join(cfg.out, task), title=f"{task}, preset {cfg.preset}")
     return summary
+
+
+@contextlib.contextmanager
+def _one_writer(out: str):
+    """The run folder's lock, held by the primary process (``None`` elsewhere); every process learns whether the
+    primary got it, so all refuse together."""
+    lock, error = None, None
+    if dist.is_primary():
+        try:
+            lock = runio.RunLock(out).__enter__()
+        except runio.RunLockedError as e:
+            error = e
+    if dist.any_process(error is not None):
+        raise error or runio.RunLockedError(f"{out} is in use (the primary process could not lock it)")
+    try:
+        yield lock
+    finally:
+        if lock is not None:
+            lock.__exit__(None, None, None)
 
 
 def _eval_done(path: str, log) -> bool:
@@ -720,8 +762,9 @@ def _run_one(g: GroupSetup, cfg: SweepConfig, resume: bool, progress: bool, do_e
     s = cfg.s
     gdir = g.dir
     os.makedirs(gdir, exist_ok=True)
-    record = runio.InvocationRecord(os.path.join(gdir, "invocations.jsonl"), device=device.device_kind,
-                                    platform=device.platform)
+    record = (runio.InvocationRecord(os.path.join(gdir, "invocations.jsonl"), device=device.device_kind,
+                                     platform=device.platform, processes=dist.count())
+              if dist.is_primary() else runio.NoRecord())
     status = "failed"
     try:
         state, history = train.run_group(
@@ -742,8 +785,9 @@ def _run_one(g: GroupSetup, cfg: SweepConfig, resume: bool, progress: bool, do_e
               "agents": len(g.labels), "collect": g.trainer.config.collect,
               "devices_used": 1 if g.mesh is None else int(g.mesh.devices.size)}
     eval_path = os.path.join(gdir, runio.eval_file_name(cfg.eval_planner))
-    if do_eval and not (resume and _eval_done(eval_path, print)):
-        if deadline is not None and deadline - time.perf_counter() < cfg.eval_reserve:
+    done = bool(dist.from_primary(resume and dist.is_primary() and _eval_done(eval_path, print)))
+    if do_eval and not done:
+        if dist.any_process(deadline is not None and deadline - time.perf_counter() < cfg.eval_reserve):
             # training is complete and checkpointed; the evaluation runs on --resume
             raise train.TimeLimitReached(s.episodes)
         t1 = time.perf_counter()
@@ -752,8 +796,8 @@ def _run_one(g: GroupSetup, cfg: SweepConfig, resume: bool, progress: bool, do_e
         evaluator = train.make_evaluator(agent, g.env_eval, s.episode_length, g.eval_collect, mesh=g.mesh)
         dists = test_disturbances_of(cfg, g.env.disturbance_size)
 
-        def check_stop(t):  # the host driver calls it every control step
-            if stop is not None and stop.is_set():
+        def check_stop(t):  # the host driver calls it every control step (one process: nothing to keep in step)
+            if stop is not None and stop.is_set() and dist.count() == 1:
                 raise train.Stopped(s.episodes, "stop requested by a signal during the test (it runs again on --resume)")
 
         returns = evaluate.evaluate_models(evaluator, state.agents.lira.params, state.agents.lira.hyper, dists,
@@ -764,13 +808,20 @@ def _run_one(g: GroupSetup, cfg: SweepConfig, resume: bool, progress: bool, do_e
         if cfg.eval_planner:
             rec["planner_overrides"] = dict(cfg.eval_planner)
             rec["planner"] = dataclasses.asdict(agent.planner.config)
-        runio.write_json_atomic(eval_path, rec)
+        if dist.is_primary():
+            runio.write_json_atomic(eval_path, rec)
         record.update(status="tested")
     return timing
 
 
 #: exit codes of ``python -m lira_jax.sweep``
-EXIT_OK, EXIT_REFUSED, EXIT_STOPPED = 0, 2, 3
+EXIT_OK, EXIT_REFUSED, EXIT_STOPPED, EXIT_PEER_LOST = 0, 2, 3, 4
+
+
+def jax_process_index() -> int:
+    import jax
+
+    return jax.process_index()
 
 
 def _install_stop_signals(stop: threading.Event) -> None:
@@ -793,7 +844,7 @@ def _install_stop_signals(stop: threading.Event) -> None:
 def main(argv=None):
     """The command line; exit codes: 0 done, 2 refused before training (a bad argument, a checkpoint of other
     settings, a run ahead of --episodes, a folder in use, no checkpoint that verifies), 3 stopped cleanly after a
-    checkpoint (--time-limit, SIGTERM, SIGINT): resume with --resume."""
+    checkpoint (--time-limit, SIGTERM, SIGINT): resume with --resume; 4 a run across processes lost a process."""
     args = parse_args(argv)
     cfg = args.config
     from lira_jax.checkpoint import ConfigMismatchError, NoVerifiedCheckpoint
@@ -811,6 +862,14 @@ def main(argv=None):
     except Stopped as e:
         print(f"python -m lira_jax.sweep: {e}", file=sys.stderr)
         raise SystemExit(EXIT_STOPPED)
+    except Exception as e:  # noqa: BLE001  (across processes: a peer that died breaks every collective)
+        if dist.count() == 1:
+            raise
+        print(f"python -m lira_jax.sweep: error: process {jax_process_index()} of {dist.count()}: the run across "
+              f"processes broke ({type(e).__name__}: {' '.join(str(e).split())[:200]}); another process has probably "
+              "stopped. The last sealed checkpoint is intact: start every process again with --resume",
+              file=sys.stderr, flush=True)
+        os._exit(EXIT_PEER_LOST)  # at once: the runtime's own shutdown would wait for the dead process
     print(json.dumps(summary, indent=1))
     for task in cfg.tasks:
         path = os.path.join(cfg.out, task, "summary.md")

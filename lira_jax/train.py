@@ -29,6 +29,7 @@ import numpy as np
 from lira_jax import agent as agent_lib
 from lira_jax import buffer as buffer_lib
 from lira_jax import checks, lira, replay, runio
+from lira_jax import distributed as dist
 from lira_jax.rollout import (Rollout, check_keys, eval_policy, fold_in, planner_init, rollout_host, rollout_jit,
                               shard_agents, train_policy)
 
@@ -166,9 +167,12 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
 
     def collect(state: GroupState, keys, progress=None):
         """One episode per agent (agent i's randomness from ``keys[i]`` only); the transitions are appended
-        to each agent's buffer."""
+        to each agent's buffer. Across processes the Rollout holds this process's agents."""
         planner, ro = rollout(state.agents.lira.params, state.agents.lira.hyper, keys, progress)
-        buffers = store(state.buffers, ro.obs, ro.action, ro.disturbance, ro.reward)
+        parts = (ro.obs, ro.action, ro.disturbance, ro.reward)
+        if dist.count() > 1 and config.collect == "host":  # this process's block of the [T, A, ...] episode
+            parts = tuple(dist.to_global(x, mesh, axis=1) for x in parts)
+        buffers = store(state.buffers, *parts)
         return state.replace(agents=state.agents.replace(planner=planner), buffers=buffers), ro
 
     return Trainer(agent=agent, env=env, config=config, init=init, collect=collect, learn=learn)
@@ -204,7 +208,7 @@ def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: st
             flat = np.asarray(disturbances).reshape(a * e, episode_length, -1)
             _, ro = rollout_host(env, step_host, carry, keys, (a, e), episode_length, disturbances=flat,
                                  progress=progress, mesh=mesh)
-            return np.asarray(ro.reward).sum(0).reshape(a, e)
+            return dist.gather(np.asarray(ro.reward).sum(0).reshape(-1, e))  # every model's, on every process
     else:
         step_scan = _as_step(policy, jit=False)
 
@@ -217,7 +221,7 @@ def make_evaluator(agent: agent_lib.Agent, env, episode_length: int, collect: st
             return ro.reward.sum(0).reshape(a, e)
 
         def evaluate(params, hyper, disturbances, keys, progress=None):
-            return np.asarray(_eval_jit(params, hyper, *shard_agents((jnp.asarray(disturbances), keys), mesh)))
+            return np.asarray(dist.gather(_eval_jit(params, hyper, *shard_agents((disturbances, keys), mesh))))
 
     return evaluate
 
@@ -312,14 +316,17 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
     from lira_jax.checkpoint import RunCheckpointer
 
     cfg = trainer.config
+    primary = dist.is_primary()  # across processes the primary alone writes the folder's shared files
     os.makedirs(run_dir, exist_ok=True)
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
     bar = None
-    if progress:
+    if progress and primary:
         from tqdm.auto import tqdm
         bar = tqdm(total=cfg.episodes, desc=desc, unit="ep", dynamic_ncols=True)
     if log is None:
         log = bar.write if bar is not None else (lambda line: print(line, file=sys.stderr, flush=True))
+    if not primary:
+        log = lambda line: None  # noqa: E731
     ckpt = RunCheckpointer(os.path.join(run_dir, "checkpoints"), config, defaults=config_defaults, log=log)
     writer = None
     try:
@@ -343,18 +350,19 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
             history = meta["history"]
             start = latest
             # the metrics file may hold episodes after the checkpoint: rewrite it from the saved history
-            tmp = metrics_path + ".resume"
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            runio.append_jsonl(tmp, history)
-            os.replace(tmp, metrics_path)
-        elif os.path.exists(metrics_path):
+            if primary:
+                tmp = metrics_path + ".resume"
+                if os.path.exists(tmp):
+                    os.remove(tmp)
+                runio.append_jsonl(tmp, history)
+                os.replace(tmp, metrics_path)
+        elif primary and os.path.exists(metrics_path):
             os.remove(metrics_path)
         if bar is not None:
             bar.update(start)
         steps = cfg.episode_length
         conditions = _by_condition(labels)
-        if tensorboard:
+        if tensorboard and primary:
             from tensorboardX import SummaryWriter
 
             writer = SummaryWriter(os.path.join(run_dir, "tensorboard"))
@@ -363,7 +371,10 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
             k_collect, k_learn = pair[:, 0], pair[:, 1]
             t0 = time.perf_counter()
             state, ro = trainer.collect(state, k_collect)
-            stats = episode_stats(ro)
+            if dist.count() > 1:  # this process's agents → every agent's
+                stats = dist.gather(episode_stats(dist.to_local(ro)))
+            else:
+                stats = episode_stats(ro)
             t1 = time.perf_counter()
             state, m = trainer.learn(state, k_learn)
             t2 = time.perf_counter()
@@ -376,7 +387,8 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                 if np.isfinite(float(ro.policy_s)):  # host driver: where the collection time went
                     row.update(wall_policy_s=float(ro.policy_s), wall_env_s=float(ro.env_s))
                 rows.append(row)
-            runio.append_jsonl(metrics_path, rows)
+            if primary:
+                runio.append_jsonl(metrics_path, rows)
             history.extend(rows)
             if writer is not None:
                 for row in rows:
@@ -386,8 +398,9 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
                             writer.add_scalar(f"{prefix}/{k}", v, row["episode"])
                 writer.flush()
             last = ep + 1 == cfg.episodes
-            out_of_time = deadline is not None and time.perf_counter() > deadline
-            stopping = stop is not None and stop.is_set()
+            # decided together: every process checkpoints and stops after the same episode
+            out_of_time = dist.any_process(deadline is not None and time.perf_counter() > deadline)
+            stopping = dist.any_process(stop is not None and stop.is_set())
             if (ep + 1) % cfg.checkpoint_every == 0 or last or out_of_time or stopping:
                 # written in the background while the next episode runs; the last one (and the one before a
                 # stop) is complete and sealed before this returns

@@ -158,7 +158,7 @@ def test_the_start_block_says_what_will_run(tmp_path):
     help_text = " ".join(sweep.build_parser().format_help().split())
     assert "paper: 12 seeds, 200 episodes of 500 steps, 1024 candidates" in help_text
     n_options = sum(1 for a in sweep.build_parser()._actions if a.option_strings and a.dest != "help")
-    assert n_options <= 23
+    assert n_options <= 24
 
 
 def test_env_overrides_reach_the_task_and_the_fingerprint(tmp_path, capsys):
