@@ -427,11 +427,12 @@ def _make_mjx(config: WormConfig) -> Env:
     from mujoco import mjx
 
     mj_model, idx = build_model(config)
-    m = mjx.put_model(mj_model, impl="jax")
+    device = jax.local_devices()[0]  # this process's (MJX's default, jax.devices()[0], may be another process's)
+    m = mjx.put_model(mj_model, impl="jax", device=device)
     # uncommitted copies: otherwise an eager reset() returns committed arrays and the first jitted
     # step after it compiles a second time (jit keys on committed-ness)
     template = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)) if isinstance(x, jax.Array) else x,
-                                      mjx.make_data(m, impl="jax"))
+                                      mjx.make_data(m, impl="jax", device=device))
     qpos0 = jnp.asarray(mj_model.qpos0, dtype=template.qpos.dtype)
     WormState = worm_state_class()
     nu = config.n_joints

@@ -144,10 +144,11 @@ def make_trainer(agent: agent_lib.Agent, env, config: TrainConfig, mesh=None) ->
             a = jax.tree.leaves(hyper)[0].shape[0]
             carry, ro = rollout_jit(env, step_scan, (params, hyper, planner_init(agent, (a,))), keys, (a,),
                                     config.episode_length)
-            return carry[2], ro
+            return carry[2], ro[:4]  # arrays only (the host timings are the host driver's)
 
         def rollout(params, hyper, keys, progress):
-            return _rollout_jit(params, hyper, shard_agents(keys, mesh))
+            planner, parts = _rollout_jit(params, hyper, shard_agents(keys, mesh))
+            return planner, Rollout(*parts)
 
     @jax.jit
     def store(buffers, obs, action, disturbance, reward):
