@@ -192,7 +192,7 @@ def plot_curves(cur, run_dir, rows=None, title: str = ""):
     for key, _ in CURVES:
         fig = curve_figure(cur, key, rows, title)
         path = os.path.join(run_dir, f"learn_{key}.png")
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=100, pil_kwargs={"optimize": True})
         plt.close(fig)
         paths.append(path)
     return paths
@@ -238,7 +238,7 @@ def plot_test(summary, run_dir, title: str = ""):
     """``test_performance.png`` (:func:`test_figure`); returns its path."""
     fig = test_figure(summary, title)
     path = os.path.join(run_dir, "test_performance.png")
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100, pil_kwargs={"optimize": True})
     _plt().close(fig)
     return path
 
