@@ -22,8 +22,8 @@ Actions and disturbances are in normalized units: they are clipped to [-1, 1] an
 head / tail maximum torque (the actuator gear). The observation (size ``3 n_joints + 5``) is
 ``[joint angles (n), joint velocities (n), previous normalized torques (n): head = previous action,
 tail = previous disturbance (``prev_disturbance="command"``: the applied command; ``"estimate"``: the tail torques
-estimated by inverse dynamics from the joints' motion, as a robot would), root height, root pitch, root forward velocity, root vertical velocity,
-root pitch velocity]``; see :func:`observation_layout`. The root body is the middle segment.
+estimated by inverse dynamics from the joints' motion, as a robot would), root height, root pitch, root forward
+velocity, root vertical velocity, root pitch velocity]``; see :func:`observation_layout`. The root body is the middle segment.
 """
 
 from __future__ import annotations

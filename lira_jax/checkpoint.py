@@ -61,11 +61,6 @@ DIGEST_FILE = "lira_digest.json"
 _DIGEST_FORMAT = "files-blake2b128/v1"
 
 
-def _json_roundtrip(x):
-    """``x`` as it reads back from a JSON file (what a restored checkpoint's metadata holds)."""
-    return json.loads(json.dumps(x, default=str))
-
-
 def _hash_file(path: str) -> str:
     h = hashlib.blake2b(digest_size=16)
     with open(path, "rb") as f:
@@ -153,6 +148,7 @@ def fingerprint(config: dict) -> str:
 
 
 def _json(x):
+    """``x`` as it reads back from a JSON file (what a restored checkpoint's metadata holds)."""
     return json.loads(json.dumps(x, default=str))
 
 
@@ -253,21 +249,14 @@ def _diff(a: dict, b: dict, prefix="", defaults=None) -> list[str]:
 
 
 def _trim_buffers(buffers: buffer_lib.Buffer):
-    """Host copy of the buffers with only the filled rows (rows [0, size) while not yet wrapped)."""
-    sizes = np.asarray(jax.device_get(buffers.size))
-    n = int(sizes.max()) if sizes.size else 0
-    data = jax.tree.map(lambda x: np.asarray(jax.device_get(x[:, :max(n, 1)])), buffers.data)
-    return {"data": serialization.to_state_dict(data), "size": sizes, "pos": np.asarray(buffers.pos),
+    """The buffers with only the filled rows (rows [0, size) while not yet wrapped): host copies, or across several
+    processes global arrays (each process writes its agents' rows) cut at the row count every process agrees on."""
+    sizes = dist.gather(buffers.size)  # every agent's (one process: a host copy)
+    n = max(int(np.max(sizes)) if np.size(sizes) else 0, 1)
+    keep = (lambda x: x) if dist.count() > 1 else (lambda x: np.asarray(jax.device_get(x)))
+    data = jax.tree.map(lambda x: keep(x[:, :n]), buffers.data)
+    return {"data": serialization.to_state_dict(data), "size": keep(buffers.size), "pos": keep(buffers.pos),
             "ring_capacity": np.asarray(buffer_lib.stacked_capacity(buffers))}
-
-
-def _trim_buffers_global(buffers: buffer_lib.Buffer):
-    """:func:`_trim_buffers` of buffers sharded over several processes: global arrays (each process writes its
-    agents' rows), and the row count every process agrees on."""
-    n = int(np.max(dist.gather(buffers.size))) if buffers.size.size else 0
-    data = jax.tree.map(lambda x: x[:, :max(n, 1)], buffers.data)
-    return {"data": serialization.to_state_dict(data), "size": buffers.size, "pos": buffers.pos,
-            "ring_capacity": np.asarray(buffer_lib.stacked_capacity(buffers))}, max(n, 1)
 
 
 def _abstract(tree):
@@ -405,16 +394,13 @@ class RunCheckpointer:
         Everything is copied to host memory before this returns (the caller may go on changing ``history``);
         with ``async_save`` the write continues in the background unless ``wait``."""
         self._seal()
-        if dist.count() > 1:  # global arrays: orbax writes every process's shards
-            tree = serialization.to_state_dict(state)
-            trimmed, rows = _trim_buffers_global(buffers)
-        else:
-            tree = serialization.to_state_dict(jax.device_get(state))
-            trimmed = _trim_buffers(buffers)
-            rows = int(jax.tree.leaves(trimmed["data"])[0].shape[1])
-        meta = {"fingerprint": self.fingerprint, "config": json.loads(json.dumps(self.config, default=str)),
+        # across processes global arrays: orbax writes every process's shards
+        tree = serialization.to_state_dict(state if dist.count() > 1 else jax.device_get(state))
+        trimmed = _trim_buffers(buffers)
+        rows = int(jax.tree.leaves(trimmed["data"])[0].shape[1])
+        meta = {"fingerprint": self.fingerprint, "config": _json(self.config),
                 "episode": int(episode), "key_data": np.asarray(jax.random.key_data(key)).tolist(),
-                "history": _json_roundtrip([dict(row) for row in history]), "extra": dict(extra or {}),
+                "history": _json([dict(row) for row in history]), "extra": dict(extra or {}),
                 "verified_by": _DIGEST_FORMAT, "buffer_rows": rows, "processes": dist.count()}
         self._mgr.save(int(episode), args=ocp.args.Composite(
             state=ocp.args.StandardSave(tree), buffers=ocp.args.StandardSave(trimmed),
@@ -574,12 +560,10 @@ def slim(src: str, dst: str, episode: Optional[int] = None) -> int:
         if episode is None or episode not in mgr.all_steps():
             raise FileNotFoundError(f"no checkpoint {'' if episode is None else episode} in {src} "
                                     f"(has {sorted(mgr.all_steps())})")
-        meta = mgr.restore(episode, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        meta = dict(mgr.restore(episode, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
         if meta.get("verified_by"):  # copy only what verifies
             verify(os.path.join(src, str(episode)))
-        r = mgr.restore(episode, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                         meta=ocp.args.JsonRestore()))
-    state, meta = dict(r["state"]), dict(r["meta"])
+        state = dict(mgr.restore(episode, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"])
     for path in SLIM_DROPS:
         node = state
         for k in path[:-1]:

@@ -292,7 +292,7 @@ READINGS = {"clip": dict(bounded_repr="clip"), "mean": dict(gap_reduction="mean"
 def parse_condition(spec: str) -> tuple[str, dict]:
     """``"proposal@clip+mean"`` → ``("proposal", {fields of the readings})``; a bare condition has none."""
     base, sep, rest = spec.partition("@")
-    names = [n for n in rest.split("+")] if sep else []
+    names = rest.split("+") if sep else []
     if base not in CONDITIONS:
         raise ValueError(f"condition {spec!r}: unknown {base!r}; allowed: {', '.join(CONDITIONS)}")
     bad = [n for n in names if n not in READINGS]

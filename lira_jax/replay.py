@@ -5,8 +5,8 @@ in minibatches of at most 32. The epoch runs as a ``lax.scan`` over chunks of ``
 chunk sizes, so every epoch length reuses the same programs); the host adds up each chunk's metric sums.
 
 The episode's metrics are means over the *applied* train steps (NaN, i.e. missing, for an agent with none); the
-counted indicators (``lira.COUNTED_METRICS``: non-finite and skipped steps) are sums. Used by the worm trainer (agents stacked on a leading axis) and the
-quadruped learner (one agent).
+counted indicators (``lira.COUNTED_METRICS``: non-finite and skipped steps) are sums. Used by the worm trainer
+(agents stacked on a leading axis) and the quadruped learner (one agent).
 """
 from __future__ import annotations
 

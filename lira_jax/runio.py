@@ -10,6 +10,7 @@ import gzip
 import json
 import os
 import platform
+import time
 from typing import Optional, Sequence
 
 import numpy as np
@@ -26,10 +27,11 @@ class EvalOnlyCheckpointError(RuntimeError):
 # --------------------------------------------------------------------------------------------------
 # Atomic files
 # --------------------------------------------------------------------------------------------------
-def write_text_atomic(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file and ``os.replace`` (never a half-written file)."""
+def write_text_atomic(path: str, text) -> None:
+    """Write ``text`` (a str, or bytes) to ``path`` via a temporary file and ``os.replace`` (never a half-written
+    file)."""
     tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
+    with open(tmp, "wb" if isinstance(text, bytes) else "w") as f:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
@@ -49,15 +51,24 @@ def write_json_atomic(path: str, obj) -> None:
     write_text_atomic(path, json.dumps(obj, indent=1, default=_json_default))
 
 
+def _jsonl(rows: Sequence[dict]) -> str:
+    return "".join(json.dumps(r, default=_json_default) + "\n" for r in rows)
+
+
 def append_jsonl(path: str, rows: Sequence[dict]) -> None:
     """Append rows as complete lines with one ``write`` call, then fsync (a kill never splits a line)."""
-    data = "".join(json.dumps(r, default=_json_default) + "\n" for r in rows).encode()
+    data = _jsonl(rows).encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         os.write(fd, data)
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def write_jsonl_atomic(path: str, rows: Sequence[dict]) -> None:
+    """Replace the JSONL file ``path`` by ``rows`` atomically (a kill leaves the old file or the new one)."""
+    write_text_atomic(path, _jsonl(rows))
 
 
 def read_jsonl(path: str) -> list[dict]:
@@ -186,8 +197,6 @@ class RunLock:
 
     def claim(self) -> None:
         """Name this process as the holder (once the run is sure to write; a refused run leaves the file as it was)."""
-        import time
-
         self._f.seek(0)
         self._f.truncate()
         self._f.write(f"PID {os.getpid()} on {platform.node()} since {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
@@ -204,7 +213,6 @@ class InvocationRecord:
     when it ends, so a killed command still counts its time up to its last update."""
 
     def __init__(self, path: str, **fields):
-        import time
         import uuid
 
         self.path = path
@@ -214,11 +222,8 @@ class InvocationRecord:
         append_jsonl(path, [self.row])
 
     def update(self, **fields) -> None:
-        import time
-
         self.row.update(fields, wall_s=time.perf_counter() - self._t0)
-        rows = [self.row if r.get("id") == self.row["id"] else r for r in read_jsonl(self.path)]
-        write_text_atomic(self.path, "".join(json.dumps(r, default=_json_default) + "\n" for r in rows))
+        write_jsonl_atomic(self.path, [self.row if r.get("id") == self.row["id"] else r for r in read_jsonl(self.path)])
 
 
 class NoRecord:

@@ -352,11 +352,7 @@ def run_group(trainer: Trainer, *, labels: Sequence[dict], hypers, init_keys, ru
             start = latest
             # the metrics file may hold episodes after the checkpoint: rewrite it from the saved history
             if primary:
-                tmp = metrics_path + ".resume"
-                if os.path.exists(tmp):
-                    os.remove(tmp)
-                runio.append_jsonl(tmp, history)
-                os.replace(tmp, metrics_path)
+                runio.write_jsonl_atomic(metrics_path, history)
         elif primary and os.path.exists(metrics_path):
             os.remove(metrics_path)
         if bar is not None:

@@ -341,11 +341,7 @@ def save_snapshot(path: str, state: learner_lib.QuadrupedState) -> None:
     """The q-VAE and LiRA parameters and hyper-parameters (no optimizer statistics), flax msgpack."""
     tree = {"qvae": state.qvae, "lira_params": state.lira.params, "lira_hyper": state.lira.hyper,
             "step": state.step}
-    data = serialization.to_bytes(jax.device_get(tree))
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    runio.write_text_atomic(path, serialization.to_bytes(jax.device_get(tree)))
 
 
 def load_snapshot(path: str, like: learner_lib.QuadrupedState) -> learner_lib.QuadrupedState:
@@ -624,11 +620,7 @@ class HostLoop:
                 history = list(meta["history"])
                 start = latest
                 self.controller.iteration_time_s = float(meta.get("extra", {}).get("iteration_time_s", 0.0))
-                tmp = metrics_path + ".resume"
-                if os.path.exists(tmp):
-                    os.remove(tmp)
-                runio.append_jsonl(tmp, history)
-                os.replace(tmp, metrics_path)
+                runio.write_jsonl_atomic(metrics_path, history)
                 self.log(f"resuming after episode {latest} ({int(buf.size)} transitions stored)")
             elif os.path.exists(metrics_path):
                 os.remove(metrics_path)
